@@ -1,0 +1,38 @@
+# evspec: `make test` on a fresh clone sets everything up, builds and runs every test.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
+ENV := source $(ROOT)/env.sh
+PYTEST_ARGS ?=
+
+.PHONY: help setup build test test-fast lint demo check-dds clean distclean
+
+help:
+	@echo "make setup      venv (ROS 2 Jazzy wheels + numpy/OpenCV/Open3D/rosbags/mcap/pytest) + colcon build"
+	@echo "make test       setup if needed, build, run every test (what CI runs)"
+	@echo "make demo       the main job on the virtual rig (see README)"
+	@echo "make check-dds  capture non-loopback traffic while nodes talk; fail on any DDS packet"
+	@echo "make lint       flake8 (ament config) + pep257 over the Python packages"
+
+setup:
+	@scripts/setup.sh
+
+build: setup
+
+test: setup
+	@$(ENV) && scripts/run_tests.sh $(PYTEST_ARGS)
+
+lint: setup
+	@$(ENV) && python -m pytest -q -p no:cacheprovider test_lint.py
+
+demo: setup
+	@$(ENV) && python -m evspec_driver.tools.demo
+
+check-dds: setup
+	@$(ENV) && python -m pytest -q -p no:cacheprovider test_workspace/test_dds_loopback.py -rs
+
+clean:
+	rm -rf build install log .setup-timing
+
+distclean: clean
+	rm -rf .venv out

@@ -1,0 +1,106 @@
+"""Small rclpy helpers shared by every evspec node (parameters, QoS, main loop).
+
+This is ROS code: it lives outside ``core`` on purpose.
+"""
+
+import signal
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+
+
+def declare_int(node, name, default, lo, hi, description, read_only=False, step=1):
+    """Declare an integer parameter with an integer-range descriptor; return its value."""
+    descriptor = ParameterDescriptor(
+        type=ParameterType.PARAMETER_INTEGER, description=description, read_only=read_only,
+        integer_range=[IntegerRange(from_value=int(lo), to_value=int(hi), step=int(step))])
+    return node.declare_parameter(name, int(default), descriptor).value
+
+
+def declare_float(node, name, default, lo, hi, description, read_only=False):
+    """Declare a float parameter with a floating-point-range descriptor; return its value."""
+    descriptor = ParameterDescriptor(
+        type=ParameterType.PARAMETER_DOUBLE, description=description, read_only=read_only,
+        floating_point_range=[FloatingPointRange(from_value=float(lo), to_value=float(hi),
+                                                 step=0.0)])
+    return node.declare_parameter(name, float(default), descriptor).value
+
+
+def declare_str(node, name, default, description, read_only=False):
+    """Declare a string parameter; return its value."""
+    descriptor = ParameterDescriptor(type=ParameterType.PARAMETER_STRING,
+                                     description=description, read_only=read_only)
+    return node.declare_parameter(name, str(default), descriptor).value
+
+
+def declare_bool(node, name, default, description, read_only=False):
+    """Declare a boolean parameter; return its value."""
+    descriptor = ParameterDescriptor(type=ParameterType.PARAMETER_BOOL,
+                                     description=description, read_only=read_only)
+    return node.declare_parameter(name, bool(default), descriptor).value
+
+
+def events_qos(depth=100):
+    """QoS of event streams: best effort, volatile, keep last ``depth`` (as metavision_driver)."""
+    return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+def latched_qos(depth=1):
+    """QoS of state-like topics: reliable, transient local, keep last ``depth``."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+def reliable_qos(depth=10):
+    """QoS of low-rate products (cubes, masks): reliable, volatile, keep last ``depth``."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+SENSOR_QOS = qos_profile_sensor_data
+
+
+def diagnostic_array(node, name, level, message, values=None, hardware_id='evspec_rig'):
+    """Build a one-status DiagnosticArray stamped with the node clock.
+
+    ``level`` is a DiagnosticStatus level (OK, WARN, ERROR, STALE); ``values`` a dict whose
+    items become KeyValue pairs (values formatted with ``str``).
+    """
+    status = DiagnosticStatus(
+        level=level, name=f'{node.get_name()}: {name}', message=message,
+        hardware_id=hardware_id,
+        values=[KeyValue(key=str(k), value=str(v)) for k, v in (values or {}).items()])
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = node.get_clock().now().to_msg()
+    return array
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_node(node_factory, args=None):
+    """Jazzy main loop: init, spin until Ctrl-C / SIGTERM / external shutdown, clean up."""
+    rclpy.init(args=args)
+    node = None
+    # SIGTERM (e.g. from a process supervisor) ends the spin like Ctrl-C does.
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        node = node_factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

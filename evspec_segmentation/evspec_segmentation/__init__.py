@@ -1,0 +1,1 @@
+"""evspec_segmentation."""

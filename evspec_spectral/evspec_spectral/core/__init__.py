@@ -1,0 +1,1 @@
+"""Pure-numpy cores of evspec_spectral (no rclpy, no message packages)."""
