@@ -23,13 +23,13 @@ test: setup
 	@$(ENV) && scripts/run_tests.sh $(PYTEST_ARGS)
 
 lint: setup
-	@$(ENV) && python -m pytest -q -p no:cacheprovider test_lint.py
+	@$(ENV) && scripts/run_tests.sh -k "flake8 or pep257"
 
 demo: setup
 	@$(ENV) && python -m evspec_driver.tools.demo
 
 check-dds: setup
-	@$(ENV) && python -m pytest -q -p no:cacheprovider test_workspace/test_dds_loopback.py -rs
+	@$(ENV) && python -m pytest -q -p no:cacheprovider evspec_driver/test/test_dds_loopback.py -rs
 
 clean:
 	rm -rf build install log .setup-timing

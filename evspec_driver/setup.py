@@ -25,6 +25,8 @@ setup(
     entry_points={
         'console_scripts': [
             'driver_node = evspec_driver.driver_node:main',
+            'msg_bench = evspec_driver.tools.msg_bench:main',
+            'demo = evspec_driver.tools.demo:main',
         ],
     },
 )
