@@ -1,0 +1,1 @@
+"""Command-line tools of evspec_driver (each prints one JSON object as its last line)."""
