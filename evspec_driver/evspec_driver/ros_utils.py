@@ -46,21 +46,21 @@ def declare_bool(node, name, default, description, read_only=False):
 
 
 def events_qos(depth=100):
-    """QoS of event streams: best effort, volatile, keep last ``depth`` (as metavision_driver)."""
+    """Return the QoS of event streams: best effort, volatile, keep last ``depth`` (as metavision_driver)."""
     return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
 def latched_qos(depth=1):
-    """QoS of state-like topics: reliable, transient local, keep last ``depth``."""
+    """Return the QoS of state-like topics: reliable, transient local, keep last ``depth``."""
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
 def reliable_qos(depth=10):
-    """QoS of low-rate products (cubes, masks): reliable, volatile, keep last ``depth``."""
+    """Return the QoS of low-rate products (cubes, masks): reliable, volatile, keep last ``depth``."""
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)

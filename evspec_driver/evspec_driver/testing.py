@@ -165,7 +165,7 @@ import importlib, importlib.abc, pkgutil, sys
 class _NoRos(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         top = name.split('.')[0]
-        if top == 'rclpy' or top.endswith('_msgs') or top.endswith('_srvs') or top == 'rosidl_runtime_py':
+        if top in ('rclpy', 'rosidl_runtime_py') or top.endswith(('_msgs', '_srvs')):
             raise ImportError('core module imported ROS package ' + name)
         return None
 sys.meta_path.insert(0, _NoRos())
