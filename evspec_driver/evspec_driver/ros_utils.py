@@ -46,7 +46,7 @@ def declare_bool(node, name, default, description, read_only=False):
 
 
 def events_qos(depth=100):
-    """Return the QoS of event streams: best effort, volatile, keep last ``depth`` (as metavision_driver)."""
+    """Return event-stream QoS: best effort, volatile, keep last ``depth`` (metavision_driver)."""
     return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.VOLATILE,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
@@ -60,7 +60,7 @@ def latched_qos(depth=1):
 
 
 def reliable_qos(depth=10):
-    """Return the QoS of low-rate products (cubes, masks): reliable, volatile, keep last ``depth``."""
+    """Return QoS for low-rate products (cubes, masks): reliable, volatile, keep last N."""
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
