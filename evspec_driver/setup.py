@@ -27,6 +27,8 @@ setup(
             'driver_node = evspec_driver.driver_node:main',
             'msg_bench = evspec_driver.tools.msg_bench:main',
             'demo = evspec_driver.tools.demo:main',
+            'bag_record = evspec_driver.tools.bag_record:main',
+            'bag_play = evspec_driver.tools.bag_play:main',
         ],
     },
 )
