@@ -175,8 +175,8 @@ class BagPlayer(Node):
                 self.get_logger().warning(f'not replaying {info.name}: '
                                           f'{self.skipped_topics[info.name]}')
                 continue
-            self._replay_publishers[info.name] = self.create_publisher(msg_class, info.name,
-                                                                qos_to_rclpy(info.qos))
+            self._replay_publishers[info.name] = self.create_publisher(
+                msg_class, info.name, qos_to_rclpy(info.qos))
             self.published[info.name] = 0
         self._clock_publisher = self.create_publisher(Clock, '/clock', 10) \
             if publish_clock else None
@@ -222,8 +222,8 @@ class BagPlayer(Node):
         first_ns = self.reader.start_time_ns + self.start_offset_ns
         wall_start = time.monotonic()
         next_clock_ns = first_ns
-        for topic, _, stamp_ns, cdr in self.reader.messages(topics=list(self._replay_publishers),
-                                                              start_ns=first_ns):
+        stream = self.reader.messages(topics=list(self._replay_publishers), start_ns=first_ns)
+        for topic, _, stamp_ns, cdr in stream:
             due = wall_start + (stamp_ns - first_ns) / 1e9 / self.rate
             while True:  # sleep until due, keeping /clock ticking meanwhile
                 if self._stop.is_set():

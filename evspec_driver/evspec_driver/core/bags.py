@@ -217,8 +217,8 @@ class BagReader:
         connections = [c for c in self._reader.connections
                        if topics is None or c.topic in topics]
         try:
-            for connection, timestamp, raw in self._reader.messages(connections=connections,
-                                                                     start=start_ns):
+            stream = self._reader.messages(connections=connections, start=start_ns)
+            for connection, timestamp, raw in stream:
                 yield connection.topic, connection.msgtype, timestamp, raw
         except Exception as error:
             raise BagError(f'{self.path}: unreadable from here on ({error})') from error
