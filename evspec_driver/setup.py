@@ -26,9 +26,12 @@ setup(
         'console_scripts': [
             'driver_node = evspec_driver.driver_node:main',
             'msg_bench = evspec_driver.tools.msg_bench:main',
+            'raw_info = evspec_driver.tools.raw_info:main',
             'demo = evspec_driver.tools.demo:main',
             'bag_record = evspec_driver.tools.bag_record:main',
             'bag_play = evspec_driver.tools.bag_play:main',
+            'raw_to_bag = evspec_driver.tools.raw_to_bag:main_raw_to_bag',
+            'bag_to_raw = evspec_driver.tools.raw_to_bag:main_bag_to_raw',
         ],
     },
 )
