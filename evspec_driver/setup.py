@@ -32,6 +32,9 @@ setup(
             'bag_play = evspec_driver.tools.bag_play:main',
             'raw_to_bag = evspec_driver.tools.raw_to_bag:main_raw_to_bag',
             'bag_to_raw = evspec_driver.tools.raw_to_bag:main_bag_to_raw',
+            'stream_bench = evspec_driver.tools.stream_bench:main',
+            'driver_bench = evspec_driver.tools.driver_bench:main',
+            'rig_sim = evspec_driver.tools.rig_sim:main',
         ],
     },
 )

@@ -55,3 +55,30 @@ def packet_bytes(msg):
     """Return ``msg.events`` as a zero-copy uint8 numpy view."""
     raw = msg.events
     return np.frombuffer(raw, dtype=np.uint8) if len(raw) else np.zeros(0, np.uint8)
+
+
+def camera_info_msg(fields, stamp, frame_id=None):
+    """Build a ``sensor_msgs/CameraInfo`` from :func:`core.calibration.camera_info_fields`."""
+    from sensor_msgs.msg import CameraInfo
+    msg = CameraInfo(width=fields['width'], height=fields['height'],
+                     distortion_model=fields['distortion_model'], d=list(fields['d']),
+                     k=fields['k'], r=fields['r'], p=fields['p'])
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id or fields['frame_id']
+    return msg
+
+
+def rig_state_msg(snapshot, stamp, frame_id):
+    """Build an ``evspec_msgs/RigState`` from a :class:`core.event_sources.RigSnapshot`."""
+    from evspec_msgs.msg import RigState
+    names = sorted(snapshot.biases)
+    msg = RigState(effective_time_us=int(snapshot.effective_time_us), bias_names=names,
+                   bias_values=[int(snapshot.biases[n]) for n in names],
+                   projector_mode=int(snapshot.projector_mode), band_name=snapshot.band_name,
+                   wavelength_nm=float(snapshot.wavelength_nm),
+                   bandwidth_nm=float(snapshot.bandwidth_nm), power=float(snapshot.power),
+                   sweep_id=int(snapshot.sweep_id), sweep_step=int(snapshot.sweep_step),
+                   sweep_band_index=int(snapshot.sweep_band_index))
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    return msg

@@ -19,13 +19,13 @@ from evspec_driver.core.bags import BagError, BagReader, BagWriter, QosProfile
 
 
 def message_class(msgtype):
-    """The generated rclpy class of 'pkg/msg/Type' (ImportError/AttributeError if absent)."""
+    """Return the generated rclpy class of 'pkg/msg/Type' (ImportError if absent)."""
     package, kind, name = msgtype.split('/')
     return getattr(importlib.import_module(f'{package}.{kind}'), name)
 
 
 def qos_to_rclpy(profile):
-    """A :class:`core.bags.QosProfile` as an rclpy QoSProfile."""
+    """Convert a :class:`core.bags.QosProfile` to an rclpy QoSProfile."""
     return QoSProfile(
         reliability=ReliabilityPolicy.BEST_EFFORT if profile.reliability == 'best_effort'
         else ReliabilityPolicy.RELIABLE,
@@ -37,7 +37,7 @@ def qos_to_rclpy(profile):
 
 
 def qos_from_rclpy(qos):
-    """An rclpy QoSProfile as a :class:`core.bags.QosProfile` (what the bag records)."""
+    """Convert an rclpy QoSProfile to a :class:`core.bags.QosProfile` (as bags record)."""
     return QosProfile(
         reliability='best_effort' if qos.reliability == ReliabilityPolicy.BEST_EFFORT
         else 'reliable',

@@ -4,6 +4,7 @@ This is ROS code: it lives outside ``core`` on purpose.
 """
 
 import signal
+import sys
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -88,14 +89,23 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def run_node(node_factory, args=None):
-    """Jazzy main loop: init, spin until Ctrl-C / SIGTERM / external shutdown, clean up."""
+def run_node(node_factory, args=None, program=None):
+    """Jazzy main loop: init, spin until Ctrl-C / SIGTERM / external shutdown, clean up.
+
+    A configuration error while constructing the node (a ``ValueError`` such as a bad
+    parameter, calibration or file, or an ``OSError`` such as a missing file) ends the
+    program with exit code 2 and one line on stderr naming the problem, not a traceback.
+    """
     rclpy.init(args=args)
     node = None
     # SIGTERM (e.g. from a process supervisor) ends the spin like Ctrl-C does.
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        node = node_factory()
+        try:
+            node = node_factory()
+        except (ValueError, OSError) as error:
+            print(f'{program or "node"}: {error}', file=sys.stderr)
+            return 2
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -43,7 +43,7 @@ _TYPESTORE = None
 
 
 def typestore():
-    """The shared rosbags Typestore: ROS 2 Jazzy + evspec_msgs + event_camera_msgs packet."""
+    """Return the shared Typestore: ROS 2 Jazzy + evspec_msgs + event_camera_msgs packet."""
     global _TYPESTORE
     if _TYPESTORE is None:
         from rosbags.typesys import Stores, get_types_from_msg, get_typestore

@@ -1,29 +1,41 @@
 """demo: the main job of the stack, as far as it is built (``make demo``).
 
-Today (issue 2): prints what is installed (ROS 2 wheels, the scientific stack, the evspec
-packages and their executables as ``ros2 run`` resolves them), then proves the ROS graph
-works: it starts every package's node as a separate process on a private loopback-only
-domain, and waits until each is seen in the graph and publishing diagnostics. Exits 0 only
-if all of them are. The last line of stdout is a JSON summary.
+1. Prints what is installed (ROS 2 wheels, the scientific stack, and every package's
+   executables as ``ros2 run`` resolves them).
+2. Starts the real nodes as separate processes on a private loopback-only domain:
+   driver_node on the live virtual rig (portable rig, canopy scene), bag_record recording
+   ``events``, ``rig_state``, ``camera_info`` and ``projector/camera_info`` into
+   ``OUT/demo_bag`` (rosbag2 MCAP), and the depth / spectral / segmentation nodes.
+3. After ``--seconds`` it stops them, reads the bag back and prints a summary: events/s,
+   packets, packets lost (sequence gaps) and the driver's own drop counter.
+
+Exits 0 only if every node came up, the bag holds events and nothing was lost. The last
+line of stdout is a JSON summary.
 """
 
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from importlib import metadata
+from pathlib import Path
 
-PACKAGES = {
+import numpy as np
+
+NODES = {
     'evspec_driver': 'driver_node',
     'evspec_depth': 'depth_node',
     'evspec_spectral': 'spectral_node',
     'evspec_segmentation': 'segmentation_node',
 }
 DISTRIBUTIONS = ('ros-jazzy-rclpy', 'ros-jazzy-rmw-fastrtps-cpp', 'ros-jazzy-common-interfaces',
-                 'numpy', 'opencv-python-headless', 'open3d-cpu', 'rosbags', 'mcap', 'pytest')
+                 'numpy', 'opencv-python-headless', 'open3d-cpu', 'rosbags', 'mcap', 'pytest',
+                 'numba')
+RECORDED_TOPICS = ('events', 'rig_state', 'camera_info', 'projector/camera_info')
 
 
 def _installed_versions():
@@ -36,72 +48,141 @@ def _installed_versions():
     return versions
 
 
-def _graph_check(domain_id, timeout_s):
+def _executable(package, name):
+    from ament_index_python.packages import get_package_prefix
+    return os.path.join(get_package_prefix(package), 'lib', package, name)
+
+
+def _watch_graph(domain_id, expected, seconds):
+    """Watch /diagnostics for ``seconds``; return node names seen and the driver's values."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from evspec_driver.testing import installed_executables
-
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain_id))
-    from ament_index_python.packages import get_package_prefix
-    processes = {
-        package: subprocess.Popen([os.path.join(get_package_prefix(package), 'lib', package, exe)],
-                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        for package, exe in PACKAGES.items() if exe in installed_executables(package)
-    }
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
-    from rclpy.executors import SingleThreadedExecutor
     observer = Node('evspec_demo_observer', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(observer)
-    reporting = set()
+    reporting, driver_values = set(), {}
 
     def on_diagnostics(array):
         for status in array.status:
-            reporting.add(status.name.split(':')[0])
+            name = status.name.split(':')[0]
+            reporting.add(name)
+            if name == 'evspec_driver':
+                driver_values.update({v.key: v.value for v in status.values})
 
     observer.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
-    expected = {'evspec_' + package.split('_', 1)[1] for package in processes}
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + seconds
     try:
-        while time.monotonic() < deadline and not expected <= reporting:
+        while time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
         in_graph = set(observer.get_node_names())
     finally:
         executor.remove_node(observer)
         observer.destroy_node()
         rclpy.try_shutdown(context=context)
-        for process in processes.values():
+    return sorted(reporting & expected), sorted(in_graph & expected), driver_values
+
+
+def _bag_summary(bag):
+    from evspec_driver.core.bags import BagReader, deserialize
+    from evspec_driver.core.packets import evt3_event_count
+    counts, seqs, events = {}, [], 0
+    with BagReader(bag) as reader:
+        for info in reader.topics():
+            counts[info.name] = info.count
+        for topic, msgtype, _, cdr in reader.messages(topics=['/events']):
+            msg = deserialize(cdr, msgtype)
+            seqs.append(int(msg.seq))
+            events += evt3_event_count(np.asarray(msg.events).view('<u2'))[0]
+        span_s = (reader.end_time_ns - reader.start_time_ns) / 1e9
+    gaps = int(np.sum(np.diff(seqs) - 1)) if len(seqs) > 1 else 0
+    return {'topics': counts, 'packets': len(seqs), 'events': events,
+            'span_s': round(span_s, 2), 'events_per_s': round(events / span_s) if span_s else 0,
+            'packets_lost_seq_gaps': gaps}
+
+
+def _stop(processes):
+    for process in processes.values():
+        if process.poll() is None:
             process.send_signal(signal.SIGINT)
-        exit_codes = {package: process.wait(timeout=10) for package, process in processes.items()}
-    return {'nodes_expected': sorted(expected), 'nodes_in_graph': sorted(in_graph & expected),
-            'nodes_reporting': sorted(reporting & expected), 'exit_codes': exit_codes,
-            'missing_executables': sorted(set(PACKAGES) - set(processes))}
+    codes = {}
+    for name, process in processes.items():
+        try:
+            codes[name] = process.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            codes[name] = process.wait()
+    return codes
 
 
 def main(argv=None):
     """Entry point of ``make demo`` / ``ros2 run evspec_driver demo``."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--timeout', type=float, default=20.0, help='graph check limit [s]')
+    parser.add_argument('--seconds', type=float, default=5.0, help='live run length [s]')
+    parser.add_argument('--out', default='out', help='output folder')
+    parser.add_argument('--scene', default='canopy', help='virtual-rig scene')
     parser.add_argument('--domain-id', type=int, default=int(os.environ.get('ROS_DOMAIN_ID', 42)))
     args = parser.parse_args(argv)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id))
     from evspec_driver.testing import installed_executables
+
     versions = _installed_versions()
     print(f'python {sys.version.split()[0]}')
     for name, version in versions.items():
         print(f'  {name:28s} {version or "MISSING"}')
-    executables = {package: installed_executables(package) for package in PACKAGES}
+    executables = {package: installed_executables(package) for package in NODES}
     for package, names in executables.items():
         print(f'  ros2 run {package:20s} {" | ".join(names) or "NOTHING INSTALLED"}')
-    graph = _graph_check(args.domain_id, args.timeout)
-    ok = (graph['nodes_reporting'] == graph['nodes_expected'] and not graph['missing_executables']
-          and all(code == 0 for code in graph['exit_codes'].values()))
-    print(f'ROS graph: {len(graph["nodes_reporting"])}/{len(PACKAGES)} nodes seen and reporting '
-          f'diagnostics on loopback domain {args.domain_id}: {"OK" if ok else "FAILED"}')
-    print(json.dumps({'ok': ok, 'versions': versions, 'executables': executables, **graph}))
+
+    out = Path(args.out)
+    bag = out / 'demo_bag'
+    shutil.rmtree(bag, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    processes = {
+        'bag_record': subprocess.Popen(
+            [_executable('evspec_driver', 'bag_record'), '--out', str(bag), '--topics',
+             *RECORDED_TOPICS], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE),
+    }
+    time.sleep(1.0)  # the recorder subscribes as soon as publishers appear
+    for package, exe in NODES.items():
+        command = [_executable(package, exe)]
+        if exe == 'driver_node':
+            command += ['--ros-args', '-p', f'scene:={args.scene}']
+        processes[exe] = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.PIPE)
+    print(f'running the virtual rig live for {args.seconds:g} s (scene {args.scene}) ...',
+          flush=True)
+    expected = {'evspec_' + package.split('_', 1)[1] for package in NODES}
+    reporting, in_graph, driver = _watch_graph(args.domain_id, expected, args.seconds + 3.0)
+    codes = _stop(processes)
+    failures = {name: process.stderr.read().decode(errors='replace').strip()[-500:]
+                for name, process in processes.items() if codes[name] != 0}
+    summary = {'versions': versions, 'executables': executables,
+               'nodes_reporting': reporting, 'nodes_in_graph': in_graph, 'exit_codes': codes,
+               'failures': failures, 'bag': str(bag)}
+    try:
+        summary['recorded'] = _bag_summary(bag)
+    except Exception as error:  # the bag is what the demo is for: report why it is missing
+        summary['recorded'] = {'error': str(error)}
+    recorded = summary['recorded']
+    summary['driver'] = {key: driver.get(key) for key in (
+        'event_rate_ev_s', 'packet_rate_hz', 'dropped_packets', 'backlog_packets',
+        'delay_median_ms', 'delay_p95_ms', 'pacing_resets')}
+    ok = (reporting == sorted(expected) and not failures and recorded.get('events', 0) > 0
+          and recorded.get('packets_lost_seq_gaps', 1) == 0 and
+          str(driver.get('dropped_packets', '0')) == '0')
+    summary['ok'] = ok
+    print(f'nodes reporting: {len(reporting)}/{len(NODES)}; bag {bag}: '
+          f'{recorded.get("packets", 0)} packets, {recorded.get("events", 0)} events, '
+          f'{recorded.get("events_per_s", 0) / 1e6:.2f} Mev/s, '
+          f'{recorded.get("packets_lost_seq_gaps", "?")} lost, driver drops '
+          f'{driver.get("dropped_packets", "?")}: {"OK" if ok else "FAILED"}')
+    print(json.dumps(summary))
     return 0 if ok else 1
 
 

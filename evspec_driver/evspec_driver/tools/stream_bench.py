@@ -1,0 +1,263 @@
+"""stream_bench: driver_node and bag_record throughput, measured over real DDS.
+
+Three measurements, each with the real executables as separate processes on a private
+loopback-only domain:
+
+- ``sim``: driver_node on the live virtual rig (portable rig, ``--scene``) for
+  ``--seconds``: achieved frame rate (EXT_TRIGGER vsyncs received per second), event rate,
+  the driver process's CPU % (of one core) and the end-to-end delay from a packet's last
+  simulated sensor time to its publication (the driver's own diagnostic, median / p95).
+- ``raw``: driver_node replaying a RAW file as fast as possible (``realtime:=false``,
+  looping): Mev/s published, counted by this process.
+- ``record``: bag_record (separate process) under packets of recorded virtual-rig scans
+  published at 1x, 2x, 4x ... the live rate: the highest rate with zero loss (every packet
+  in the bag, bytes identical by SHA-256), as MB/s and Mev/s.
+
+Last stdout line: one JSON object with a key per measurement.
+"""
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _executable(name):
+    from ament_index_python.packages import get_package_prefix
+    return str(Path(get_package_prefix('evspec_driver')) / 'lib' / 'evspec_driver' / name)
+
+
+class _Listener:
+    """An in-process rclpy context with one node; spin it with :meth:`spin_for`."""
+
+    def __init__(self, domain_id):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = Node('stream_bench', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_for(self, seconds, until=None):
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and not (until and until()):
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def close(self):
+        import rclpy
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _stop(process):
+    import signal
+    process.send_signal(signal.SIGINT)
+    try:
+        process.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def bench_sim(env, domain_id, seconds, scene):
+    """Measure driver_node's sim backend; return a dict."""
+    import psutil
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from evspec_driver.core.packets import evt3_event_count
+    from evspec_driver.ros_utils import events_qos
+    from evspec_msgs.msg import EventPacket
+    driver = subprocess.Popen([_executable('driver_node'), '--ros-args', '-p', f'scene:={scene}'],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    listener = _Listener(domain_id)
+    counts = {'packets': 0, 'events': 0, 'triggers': 0}
+    diagnostics = []
+
+    def on_packet(msg):
+        events, triggers = evt3_event_count(np.frombuffer(msg.events, np.uint16))
+        counts['packets'] += 1
+        counts['events'] += events
+        counts['triggers'] += triggers
+
+    listener.node.create_subscription(EventPacket, 'events', on_packet, events_qos(1000))
+    listener.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    try:
+        listener.spin_for(30.0, until=lambda: counts['packets'] > 100)  # warm-up
+        process = psutil.Process(driver.pid)
+        cpu_start, wall_start = process.cpu_times(), time.monotonic()
+        start = dict(counts)
+        diagnostics.clear()
+        listener.spin_for(seconds)
+        cpu_end, wall = process.cpu_times(), time.monotonic() - wall_start
+    finally:
+        _stop(driver)
+        listener.close()
+    delay = {}
+    for array in diagnostics:
+        for status in array.status:
+            values = {v.key: v.value for v in status.values}
+            if status.name.startswith('evspec_driver') and 'delay_median_ms' in values:
+                delay = {'delay_median_ms': float(values['delay_median_ms']),
+                         'delay_p95_ms': float(values['delay_p95_ms']),
+                         'dropped_packets': int(values['dropped_packets']),
+                         'pacing_resets': int(values['pacing_resets'])}
+    cpu_s = (cpu_end.user - cpu_start.user) + (cpu_end.system - cpu_start.system)
+    events = counts['events'] - start['events']
+    frames = counts['triggers'] - start['triggers']
+    return {'scene': scene, 'seconds': round(wall, 2), 'frame_rate_hz': round(frames / wall, 2),
+            'event_rate_mev_s': round(events / wall / 1e6, 3),
+            'events_per_frame': round(events / max(frames, 1)),
+            'packets_per_s': round((counts['packets'] - start['packets']) / wall, 1),
+            'cpu_percent_of_one_core': round(100 * cpu_s / wall, 1), **delay}
+
+
+def bench_raw(env, domain_id, path, seconds):
+    """Measure driver_node's raw backend as fast as possible; return a dict."""
+    from evspec_driver.core.packets import evt3_event_count
+    from evspec_driver.ros_utils import events_qos
+    from evspec_msgs.msg import EventPacket
+    driver = subprocess.Popen([_executable('driver_node'), '--ros-args', '-p', 'backend:=raw',
+                               '-p', f'input_path:={path}', '-p', 'realtime:=false',
+                               '-p', 'loop:=true'],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    listener = _Listener(domain_id)
+    counts = {'events': 0, 'packets': 0}
+
+    def on_packet(msg):
+        counts['events'] += evt3_event_count(np.frombuffer(msg.events, np.uint16))[0]
+        counts['packets'] += 1
+
+    listener.node.create_subscription(EventPacket, 'events', on_packet, events_qos(1000))
+    try:
+        listener.spin_for(30.0, until=lambda: counts['packets'] > 50)
+        start, started = dict(counts), time.monotonic()
+        listener.spin_for(seconds)
+        wall = time.monotonic() - started
+    finally:
+        _stop(driver)
+        listener.close()
+    return {'file': Path(path).name, 'seconds': round(wall, 2),
+            'mev_s_published': round((counts['events'] - start['events']) / wall / 1e6, 3),
+            'packets_per_s': round((counts['packets'] - start['packets']) / wall, 1)}
+
+
+def _scan_packets(frames, scene):
+    from evspec_driver.core.packets import EventPacketizer
+    from evspec_driver.core.virtual_rig import VirtualRig
+    rig = VirtualRig(scene, 'portable', encode=False)
+    packetizer = EventPacketizer(1000, width=rig.width, height=rig.height)
+    chunks = []
+    for _ in range(frames):
+        frame = rig.frame()
+        chunks += packetizer.feed(frame.events, frame.triggers)
+    return chunks + packetizer.flush(), rig.calibration.scan.frame_period_us
+
+
+def bench_record(env, domain_id, scene, factors, frames):
+    """Highest zero-loss publishing rate into bag_record; return a dict."""
+    from evspec_driver.conversions import set_packet_bytes
+    from evspec_driver.core.bags import BagReader, deserialize
+    from evspec_driver.ros_utils import events_qos
+    from evspec_msgs.msg import EventPacket
+    chunks, frame_us = _scan_packets(frames, scene)
+    span_s = frames * frame_us / 1e6
+    messages = []
+    for seq, chunk in enumerate(chunks):
+        msg = EventPacket(height=480, width=640, seq=seq, encoding='evt3')
+        set_packet_bytes(msg, chunk.payload)
+        messages.append(msg)
+    digests = [hashlib.sha256(c.payload).hexdigest() for c in chunks]
+    megabytes = sum(len(c.payload) for c in chunks) / 1e6
+    events = sum(c.event_count for c in chunks)
+    trials = []
+    workdir = Path(tempfile.mkdtemp(prefix='evspec_stream_bench_'))
+    try:
+        for factor in factors:
+            bag = workdir / f'bag_{factor}x'
+            recorder = subprocess.Popen([_executable('bag_record'), '--out', str(bag),
+                                         '--topics', 'events'], env=env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            listener = _Listener(domain_id)
+            publisher = listener.node.create_publisher(EventPacket, 'events', events_qos(100))
+            listener.spin_for(20.0, until=lambda: publisher.get_subscription_count() > 0)
+            listener.spin_for(1.0)
+            started = time.monotonic()
+            for index, msg in enumerate(messages):
+                due = started + index * span_s / factor / len(messages)
+                while time.monotonic() < due:
+                    time.sleep(0)
+                publisher.publish(msg)
+            took = time.monotonic() - started
+            listener.spin_for(3.0)
+            listener.close()
+            _stop(recorder)
+            with BagReader(bag) as reader:
+                got = [hashlib.sha256(bytes(deserialize(cdr, t).events)).hexdigest()
+                       for _, t, _, cdr in reader.messages()]
+            lossless = got == digests
+            trials.append({'factor': factor, 'seconds': round(took, 3),
+                           'mb_s': round(megabytes / took, 1),
+                           'mev_s': round(events / took / 1e6, 2),
+                           'recorded': len(got), 'sent': len(digests), 'lossless': lossless})
+            shutil.rmtree(bag, ignore_errors=True)
+            if not lossless:
+                break
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    best = max((t for t in trials if t['lossless']), key=lambda t: t['mb_s'], default=None)
+    return {'scene': scene, 'frames': frames, 'packets': len(chunks),
+            'megabytes': round(megabytes, 2), 'events': events, 'trials': trials,
+            'zero_loss_mb_s': best['mb_s'] if best else 0.0,
+            'zero_loss_mev_s': best['mev_s'] if best else 0.0}
+
+
+def main(argv=None):
+    """Entry point of ``ros2 run evspec_driver stream_bench``."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--only', nargs='+', choices=['sim', 'raw', 'record'],
+                        default=['sim', 'raw', 'record'])
+    parser.add_argument('--seconds', type=float, default=10.0, help='per measurement [s]')
+    parser.add_argument('--scene', default='canopy')
+    parser.add_argument('--raw', default=None,
+                        help='RAW file for the raw measurement (default: the shared Gen3 '
+                             'EVT 2.0 sample, if present)')
+    parser.add_argument('--factors', type=int, nargs='+', default=[1, 2, 4, 8, 16])
+    parser.add_argument('--record-frames', type=int, default=60)
+    parser.add_argument('--domain-id', type=int, default=190)
+    args = parser.parse_args(argv)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               ROS_DOMAIN_ID=str(args.domain_id))
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    result = {}
+    if 'sim' in args.only:
+        result['sim'] = bench_sim(env, args.domain_id, args.seconds, args.scene)
+        print('sim:', result['sim'], flush=True)
+    if 'raw' in args.only:
+        raw = args.raw or str(Path(__file__).resolve().parents[3] / '..' / 'shared' / 'data' /
+                              'prophesee' / 'evt2_sample.raw')
+        if Path(raw).exists():
+            result['raw'] = bench_raw(env, args.domain_id, raw, args.seconds)
+        else:
+            result['raw'] = {'skipped': f'{raw} not found; pass --raw FILE'}
+        print('raw:', result['raw'], flush=True)
+    if 'record' in args.only:
+        result['record'] = bench_record(env, args.domain_id, args.scene, args.factors,
+                                        args.record_frames)
+        print('record:', result['record'], flush=True)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
