@@ -47,4 +47,4 @@ class DepthNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run evspec_depth depth_node``."""
-    return run_node(DepthNode, args)
+    return run_node(DepthNode, args, program='depth_node')

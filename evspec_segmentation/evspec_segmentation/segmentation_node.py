@@ -37,4 +37,4 @@ class SegmentationNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run evspec_segmentation segmentation_node``."""
-    return run_node(SegmentationNode, args)
+    return run_node(SegmentationNode, args, program='segmentation_node')

@@ -43,4 +43,4 @@ class SpectralNode(Node):
 
 def main(args=None):
     """Entry point of ``ros2 run evspec_spectral spectral_node``."""
-    return run_node(SpectralNode, args)
+    return run_node(SpectralNode, args, program='spectral_node')
