@@ -12,6 +12,10 @@ import os
 import pytest
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# The project's Fast DDS profile (big shared-memory segments, UDP on loopback only), as
+# env.sh sets it, so tests run the transport configuration users run.
+os.environ.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), 'evspec_driver', 'config', 'fastdds_evspec.xml'))
 
 # Domains 100..199, offset by process id so concurrent test runs rarely meet; 0..99 are
 # left to people's interactive shells (env.sh defaults to 42).

@@ -36,5 +36,8 @@ fi
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42}
 export RMW_IMPLEMENTATION=${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}
+# Large shared-memory segments for the ~45 MB/s scan stream, UDP on loopback only
+# (why: evspec_driver/config/fastdds_evspec.xml).
+export FASTRTPS_DEFAULT_PROFILES_FILE=${FASTRTPS_DEFAULT_PROFILES_FILE:-$_evspec_root/evspec_driver/config/fastdds_evspec.xml}
 export EVSPEC_ROOT="$_evspec_root"
 unset _evspec_root _evspec_venv _var
