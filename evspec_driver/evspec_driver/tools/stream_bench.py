@@ -9,9 +9,9 @@ loopback-only domain:
   simulated sensor time to its publication (the driver's own diagnostic, median / p95).
 - ``raw``: driver_node replaying a RAW file as fast as possible (``realtime:=false``,
   looping): Mev/s published, counted by this process.
-- ``record``: bag_record (separate process) under packets of recorded virtual-rig scans
-  published at 1x, 2x, 4x ... the live rate: the highest rate with zero loss (every packet
-  in the bag, bytes identical by SHA-256), as MB/s and Mev/s.
+- ``record``: bag_record (separate process) under virtual-rig scan packets published for
+  ``--seconds`` at 1x, 2x, 3x, 4x the live rate: the highest sustained rate with zero loss
+  (every packet in the bag, in order, bytes identical by SHA-256), as MB/s and Mev/s.
 
 Last stdout line: one JSON object with a key per measurement.
 """
@@ -164,22 +164,22 @@ def _scan_packets(frames, scene):
     return chunks + packetizer.flush(), rig.calibration.scan.frame_period_us
 
 
-def bench_record(env, domain_id, scene, factors, frames):
-    """Highest zero-loss publishing rate into bag_record; return a dict."""
+def bench_record(env, domain_id, scene, factors, frames, seconds):
+    """Highest sustained zero-loss rate into bag_record (a separate process); return a dict.
+
+    Each trial publishes recorded virtual-rig scan packets for ``seconds`` at ``factor``
+    times the live rate (cycling over ``frames`` frames of packets, each with a new seq)
+    and checks that the bag holds every packet, in order, bytes identical. The sustained
+    rate is what the recorder itself wrote per second: bytes / (last - first receive time
+    in the bag), so buffering cannot flatter it.
+    """
     from evspec_driver.conversions import set_packet_bytes
     from evspec_driver.core.bags import BagReader, deserialize
     from evspec_driver.ros_utils import events_qos
     from evspec_msgs.msg import EventPacket
     chunks, frame_us = _scan_packets(frames, scene)
-    span_s = frames * frame_us / 1e6
-    messages = []
-    for seq, chunk in enumerate(chunks):
-        msg = EventPacket(height=480, width=640, seq=seq, encoding='evt3')
-        set_packet_bytes(msg, chunk.payload)
-        messages.append(msg)
+    live_packets_per_s = len(chunks) / (frames * frame_us / 1e6)
     digests = [hashlib.sha256(c.payload).hexdigest() for c in chunks]
-    megabytes = sum(len(c.payload) for c in chunks) / 1e6
-    events = sum(c.event_count for c in chunks)
     trials = []
     workdir = Path(tempfile.mkdtemp(prefix='evspec_stream_bench_'))
     try:
@@ -192,34 +192,58 @@ def bench_record(env, domain_id, scene, factors, frames):
             publisher = listener.node.create_publisher(EventPacket, 'events', events_qos(100))
             listener.spin_for(20.0, until=lambda: publisher.get_subscription_count() > 0)
             listener.spin_for(1.0)
+            count = int(seconds * live_packets_per_s * factor)
+            msg = EventPacket(height=480, width=640, encoding='evt3')
             started = time.monotonic()
-            for index, msg in enumerate(messages):
-                due = started + index * span_s / factor / len(messages)
+            for seq in range(count):
+                due = started + seq / (live_packets_per_s * factor)
                 while time.monotonic() < due:
                     time.sleep(0)
+                msg.seq = seq
+                set_packet_bytes(msg, chunks[seq % len(chunks)].payload)
                 publisher.publish(msg)
             took = time.monotonic() - started
             listener.spin_for(3.0)
             listener.close()
             _stop(recorder)
+            got, stamps, size = [], [], 0
             with BagReader(bag) as reader:
-                got = [hashlib.sha256(bytes(deserialize(cdr, t).events)).hexdigest()
-                       for _, t, _, cdr in reader.messages()]
-            lossless = got == digests
-            trials.append({'factor': factor, 'seconds': round(took, 3),
-                           'mb_s': round(megabytes / took, 1),
-                           'mev_s': round(events / took / 1e6, 2),
-                           'recorded': len(got), 'sent': len(digests), 'lossless': lossless})
+                for _, msgtype, stamp, cdr in reader.messages():
+                    packet = deserialize(cdr, msgtype)
+                    got.append((int(packet.seq), hashlib.sha256(bytes(packet.events)).hexdigest()))
+                    stamps.append(stamp)
+                    size += len(packet.events)
+            expected = [(seq, digests[seq % len(chunks)]) for seq in range(count)]
+            lossless = got == expected
+            span_s = (stamps[-1] - stamps[0]) / 1e9 if len(stamps) > 1 else took
+            events = sum(chunks[seq % len(chunks)].event_count for seq, _ in got)
+            trials.append({'factor': factor, 'publish_s': round(took, 2),
+                           'record_span_s': round(span_s, 2), 'sent': count,
+                           'recorded': len(got), 'lossless': lossless,
+                           'sustained_mb_s': round(size / 1e6 / span_s, 1),
+                           'sustained_mev_s': round(events / 1e6 / span_s, 2)})
+            print('  record trial:', trials[-1], flush=True)
             shutil.rmtree(bag, ignore_errors=True)
             if not lossless:
                 break
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
-    best = max((t for t in trials if t['lossless']), key=lambda t: t['mb_s'], default=None)
-    return {'scene': scene, 'frames': frames, 'packets': len(chunks),
-            'megabytes': round(megabytes, 2), 'events': events, 'trials': trials,
-            'zero_loss_mb_s': best['mb_s'] if best else 0.0,
-            'zero_loss_mev_s': best['mev_s'] if best else 0.0}
+    best = max((t for t in trials if t['lossless']), key=lambda t: t['sustained_mb_s'],
+               default=None)
+    return {'scene': scene, 'live_packets_per_s': round(live_packets_per_s, 1),
+            'trials': trials,
+            'zero_loss_mb_s': best['sustained_mb_s'] if best else 0.0,
+            'zero_loss_mev_s': best['sustained_mev_s'] if best else 0.0}
+
+
+def _shared_sample(name):
+    """Find ``../shared/data/prophesee/<name>`` from the env or the working directory."""
+    candidates = []
+    if os.environ.get('EVSPEC_PROPHESEE_DATA'):
+        candidates.append(Path(os.environ['EVSPEC_PROPHESEE_DATA']) / name)
+    for base in (Path(os.environ.get('EVSPEC_ROOT', '.')), Path.cwd()):
+        candidates.append(base.resolve().parent / 'shared' / 'data' / 'prophesee' / name)
+    return next((c for c in candidates if c.exists()), candidates[-1])
 
 
 def main(argv=None):
@@ -232,8 +256,9 @@ def main(argv=None):
     parser.add_argument('--raw', default=None,
                         help='RAW file for the raw measurement (default: the shared Gen3 '
                              'EVT 2.0 sample, if present)')
-    parser.add_argument('--factors', type=int, nargs='+', default=[1, 2, 4, 8, 16])
-    parser.add_argument('--record-frames', type=int, default=60)
+    parser.add_argument('--factors', type=float, nargs='+', default=[1, 2, 3, 4])
+    parser.add_argument('--record-frames', type=int, default=30,
+                        help='distinct scan frames cycled through by the record trials')
     parser.add_argument('--domain-id', type=int, default=190)
     args = parser.parse_args(argv)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
@@ -244,8 +269,7 @@ def main(argv=None):
         result['sim'] = bench_sim(env, args.domain_id, args.seconds, args.scene)
         print('sim:', result['sim'], flush=True)
     if 'raw' in args.only:
-        raw = args.raw or str(Path(__file__).resolve().parents[3] / '..' / 'shared' / 'data' /
-                              'prophesee' / 'evt2_sample.raw')
+        raw = args.raw or str(_shared_sample('evt2_sample.raw'))
         if Path(raw).exists():
             result['raw'] = bench_raw(env, args.domain_id, raw, args.seconds)
         else:
@@ -253,7 +277,7 @@ def main(argv=None):
         print('raw:', result['raw'], flush=True)
     if 'record' in args.only:
         result['record'] = bench_record(env, args.domain_id, args.scene, args.factors,
-                                        args.record_frames)
+                                        args.record_frames, args.seconds)
         print('record:', result['record'], flush=True)
     print(json.dumps(result))
     return 0
