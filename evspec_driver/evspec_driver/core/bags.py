@@ -233,3 +233,38 @@ def deserialize(cdr, msgtype):
         return typestore().deserialize_cdr(cdr, msgtype)
     except Exception as error:
         raise BagError(f'cannot deserialise a {msgtype} message: {error}') from error
+
+
+def _header(stamp_ns, frame_id):
+    store = typestore()
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return store.types['std_msgs/msg/Header'](
+        stamp=store.types['builtin_interfaces/msg/Time'](sec=sec, nanosec=nanosec),
+        frame_id=frame_id)
+
+
+def rig_state_record(snapshot, stamp_ns, frame_id):
+    """Build a rosbags ``evspec_msgs/msg/RigState`` from a RigSnapshot (for writing bags)."""
+    import numpy as np
+    names = sorted(snapshot.biases)
+    return typestore().types[RIG_STATE_TYPE](
+        header=_header(stamp_ns, frame_id), effective_time_us=int(snapshot.effective_time_us),
+        bias_names=names, bias_values=np.array([snapshot.biases[n] for n in names], np.int32),
+        projector_mode=int(snapshot.projector_mode), band_name=snapshot.band_name,
+        wavelength_nm=float(snapshot.wavelength_nm), bandwidth_nm=float(snapshot.bandwidth_nm),
+        power=float(snapshot.power), sweep_id=int(snapshot.sweep_id),
+        sweep_step=int(snapshot.sweep_step), sweep_band_index=int(snapshot.sweep_band_index))
+
+
+def camera_info_record(fields, stamp_ns, frame_id=None):
+    """Build a rosbags ``sensor_msgs/msg/CameraInfo`` from ``camera_info_fields`` output."""
+    import numpy as np
+    store = typestore()
+    roi = store.types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
+                                                          width=0, do_rectify=False)
+    return store.types['sensor_msgs/msg/CameraInfo'](
+        header=_header(stamp_ns, frame_id or fields['frame_id']), height=fields['height'],
+        width=fields['width'], distortion_model=fields['distortion_model'],
+        d=np.array(fields['d'], np.float64), k=np.array(fields['k'], np.float64),
+        r=np.array(fields['r'], np.float64), p=np.array(fields['p'], np.float64),
+        binning_x=0, binning_y=0, roi=roi)

@@ -86,25 +86,39 @@ def rule_violations(biases):
     return problems
 
 
-def apply_bias(biases, name, value):
-    """Return a new bias dict with ``name`` set to ``value``, or raise :class:`BiasError`.
+def apply_biases(current, changes):
+    """Return ``current`` with ``changes`` (dict name -> int) applied, checked as a whole.
 
-    ``biases`` is the full set in force (dict name -> int); it is not modified.
+    Raises :class:`BiasError` with the code the ``SetBias`` service answers: an unknown
+    bias, a non-integer or out-of-range value, writing a read-only bias with a value other
+    than the one it has, or a cross-rule the resulting set breaks. ``current`` is not
+    modified.
     """
-    spec = BIAS_SPECS.get(name)
-    if spec is None:
-        raise BiasError(BiasError.UNKNOWN_BIAS,
-                        f'unknown bias {name!r}; known: {", ".join(BIAS_SPECS)}')
-    if spec.read_only:
-        raise BiasError(BiasError.READ_ONLY, f'{name} is read only (fixed at {spec.default})')
-    value = int(value)
-    if not spec.min_value <= value <= spec.max_value:
-        raise BiasError(BiasError.OUT_OF_RANGE,
-                        f'{name} = {value} outside the allowed range '
-                        f'[{spec.min_value}, {spec.max_value}]')
-    updated = dict(biases)
-    updated[name] = value
+    updated = dict(current)
+    for name, value in changes.items():
+        spec = BIAS_SPECS.get(name)
+        if spec is None:
+            raise BiasError(BiasError.UNKNOWN_BIAS,
+                            f'unknown bias {name!r}; known: {", ".join(BIAS_SPECS)}')
+        if isinstance(value, bool) or int(value) != value:
+            raise BiasError(BiasError.OUT_OF_RANGE, f'{name} must be an integer, got {value!r}')
+        value = int(value)
+        if spec.read_only:
+            if value != updated.get(name, spec.default):
+                raise BiasError(BiasError.READ_ONLY,
+                                f'{name} is read only (fixed at {spec.default})')
+            continue
+        if not spec.min_value <= value <= spec.max_value:
+            raise BiasError(BiasError.OUT_OF_RANGE,
+                            f'{name} = {value} outside the allowed range '
+                            f'[{spec.min_value}, {spec.max_value}]')
+        updated[name] = value
     problems = rule_violations(updated)
     if problems:
         raise BiasError(BiasError.RULE_VIOLATION, '; '.join(problems))
     return updated
+
+
+def apply_bias(biases, name, value):
+    """Return a new bias dict with ``name`` set to ``value``, or raise :class:`BiasError`."""
+    return apply_biases(biases, {name: value})

@@ -50,37 +50,8 @@ class RigError(ValueError):
     """An invalid rig request (ROI, pose, schedule time, frame count)."""
 
 
-def validate_biases(current, changes):
-    """Merge ``changes`` (name → int) into ``current`` and check the Gen3.1 rules at once.
-
-    Returns the new full bias dict; raises :class:`biases.BiasError` (code + message) for an
-    unknown or read-only bias, a value out of range or a broken cross-rule.
-    """
-    updated = dict(current)
-    for name, value in changes.items():
-        spec = bias_rules.BIAS_SPECS.get(name)
-        if spec is None:
-            raise bias_rules.BiasError(bias_rules.BiasError.UNKNOWN_BIAS,
-                                       f'unknown bias {name!r}; known: '
-                                       f'{", ".join(bias_rules.BIAS_SPECS)}')
-        if isinstance(value, bool) or int(value) != value:
-            raise bias_rules.BiasError(bias_rules.BiasError.OUT_OF_RANGE,
-                                       f'{name} must be an integer, got {value!r}')
-        value = int(value)
-        if spec.read_only:
-            if value != spec.default:
-                raise bias_rules.BiasError(bias_rules.BiasError.READ_ONLY,
-                                           f'{name} is read only (fixed at {spec.default})')
-            continue
-        if not spec.min_value <= value <= spec.max_value:
-            raise bias_rules.BiasError(bias_rules.BiasError.OUT_OF_RANGE,
-                                       f'{name} = {value} outside the allowed range '
-                                       f'[{spec.min_value}, {spec.max_value}]')
-        updated[name] = value
-    problems = bias_rules.rule_violations(updated)
-    if problems:
-        raise bias_rules.BiasError(bias_rules.BiasError.RULE_VIOLATION, '; '.join(problems))
-    return updated
+# The rig checks bias sets with the driver's own rules (one implementation).
+validate_biases = bias_rules.apply_biases
 
 
 @dataclass

@@ -20,11 +20,17 @@ def _fail(tool, error):
 
 
 def raw_to_bag(input_path, output_path, packet_us=1000, topic='/events',
-               frame_id='evspec_camera_optical_frame', stamp_offset_s=0.0):
-    """Convert; return a summary dict. Raises CodecError / BagError / OSError."""
+               frame_id='evspec_camera_optical_frame', stamp_offset_s=0.0, states=(),
+               camera_infos=()):
+    """Convert; return a summary dict. Raises CodecError / BagError / OSError.
+
+    ``states``: RigSnapshots to record on ``/rig_state`` (stamped at their effective sensor
+    time); ``camera_infos``: ``(topic, camera_info_fields)`` pairs recorded once, latched.
+    """
     import numpy as np
 
-    from evspec_driver.core.bags import BagWriter, QosProfile, typestore
+    from evspec_driver.core.bags import (BagWriter, QosProfile, camera_info_record,
+                                         rig_state_record, typestore)
     from evspec_driver.core.event_sources import RecordingSource
 
     source = RecordingSource(input_path, packet_time_us=packet_us)
@@ -37,7 +43,19 @@ def raw_to_bag(input_path, output_path, packet_us=1000, topic='/events',
     with BagWriter(output_path) as writer:
         writer.add_topic(topic, 'evspec_msgs/msg/EventPacket',
                          QosProfile('best_effort', 'volatile', 'keep_last', 100))
+        latched = QosProfile('reliable', 'transient_local', 'keep_last', 16)
+        for info_topic, fields in camera_infos:
+            writer.add_topic(info_topic, 'sensor_msgs/msg/CameraInfo', latched)
+            writer.write_message(info_topic, offset_ns, camera_info_record(fields, offset_ns))
+        pending = sorted(states, key=lambda s: s.effective_time_us)
+        if pending:
+            writer.add_topic('/rig_state', 'evspec_msgs/msg/RigState', latched)
         for _, chunk in source.items():
+            while pending and pending[0].effective_time_us <= max(chunk.last_time_us, 0):
+                state = pending.pop(0)
+                stamp = offset_ns + state.effective_time_us * 1000
+                writer.write_message('/rig_state', stamp,
+                                     rig_state_record(state, stamp, frame_id))
             stamp_ns = offset_ns + chunk.first_time_us * 1000
             sec, nanosec = divmod(stamp_ns, 1_000_000_000)
             msg = packet_type(header=header_type(stamp=time_type(sec=sec, nanosec=nanosec),
@@ -48,6 +66,9 @@ def raw_to_bag(input_path, output_path, packet_us=1000, topic='/events',
             writer.write_message(topic, stamp_ns, msg)
             packets += 1
             events += chunk.event_count
+        for state in pending:  # changes after the last event still describe the recording
+            stamp = offset_ns + state.effective_time_us * 1000
+            writer.write_message('/rig_state', stamp, rig_state_record(state, stamp, frame_id))
     return {'input': str(input_path), 'out': str(output_path), 'format': source.format,
             'packets': packets, 'events': events, 'width': source.width,
             'height': source.height, 'decoder': source.stats.as_dict()}

@@ -16,6 +16,10 @@
 - ``DIR/ground_truth.json``: scene, rig, seed, frames, biases, schedule, projector, event
   counts, band names, per-frame records and the physics configuration.
 
+With ``--bag DIR`` the same stream also goes into a rosbag2 MCAP bag: ``/events``
+(EventPackets of 1 ms, the RAW's words unchanged), ``/rig_state`` (one per bias or
+projector change, stamped at its sensor time) and the two camera infos.
+
 The last stdout line is JSON ``{"frames", "events", "out", ...}``.
 """
 
@@ -124,6 +128,8 @@ def build_parser():
     p.add_argument('--backend', default=None, choices=('numpy', 'numba'),
                    help='per-frame kernels and codec backend (default numba if importable)')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
+    p.add_argument('--bag', default=None, metavar='DIR',
+                   help='also write a rosbag2 MCAP bag (events, rig_state, camera infos)')
     return p
 
 
@@ -269,51 +275,57 @@ def run(args):
     }
     with open(out / 'ground_truth.json', 'w') as fh:
         json.dump(meta, fh, indent=1)
+    bag = _write_bag(args, calib, raw_path, frames) if args.bag else None
     return {'frames': args.frames, 'events': totals['events'], 'out': str(out),
+            'bag': bag['out'] if bag else None,
             'raw': str(raw_path), 'triggers': totals['triggers'],
             'readout_dropped': totals['readout_dropped'], 'lit_pixels': desc['lit_pixels'],
             'simulate_s': round(sim_s, 3)}
 
 
-class _FallbackRawWriter:
-    """Minimal RAW writer (used only if core.raw_writer is not available)."""
-
-    def __init__(self, path, width, height, plugin_name):
-        import datetime
-        self._file = open(path, 'wb')
-        date = datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M:%S')
-        lines = [f'% date {date}', '% evt 3.0', f'% format EVT3;height={height};width={width}',
-                 f'% geometry {width}x{height}', f'% plugin_name {plugin_name}', '% end']
-        self._file.write(('\n'.join(lines) + '\n').encode('ascii'))
-
-    def write(self, payload):
-        self._file.write(payload)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self._file.close()
-
-
 def _raw_writer(path, width, height):
-    try:
-        from evspec_driver.core.raw_writer import RawWriter
-    except ImportError:
-        return _FallbackRawWriter(path, width, height, 'evspec_virtual_rig')
+    from evspec_driver.core.raw_writer import RawWriter
     return RawWriter(path, width, height, plugin_name='evspec_virtual_rig')
+
+
+def _write_bag(args, calib, raw_path, frames):
+    """Convert ``events.raw`` into a bag with rig_state per projector/bias change."""
+    from evspec_driver.core.calibration import camera_info_fields
+    from evspec_driver.core.event_sources import RigSnapshot
+    from evspec_driver.tools.raw_to_bag import raw_to_bag
+    modes = {'OFF': 0, 'SCAN': 1, 'FLASH': 2}
+    states, previous = [], None
+    for frame in frames:
+        key = (tuple(sorted(frame['biases'].items())), tuple(sorted(
+            (k, str(v)) for k, v in frame['projector'].items())))
+        if key == previous:
+            continue
+        previous = key
+        projector = frame['projector']
+        band = calib.band(projector['band']) if projector.get('band') else None
+        on = projector['mode'] != 'OFF'
+        states.append(RigSnapshot(
+            effective_time_us=frame['t_start_us'], biases=dict(frame['biases']),
+            projector_mode=modes[projector['mode']], band_name=band.name if band else '',
+            wavelength_nm=band.wavelength_nm if band else 0.0,
+            bandwidth_nm=band.bandwidth_nm if band else 0.0,
+            power=float(projector['power']) if on else 0.0))
+    infos = [('/camera_info', camera_info_fields(calib, 'camera')),
+             ('/projector/camera_info', camera_info_fields(calib, 'projector'))]
+    return raw_to_bag(raw_path, args.bag, states=states, camera_infos=infos)
 
 
 def main(argv=None):
     """Console entry point: ``rig_sim --scene S --rig R --frames N --out DIR``."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    from evspec_driver.core.bags import BagError
     from evspec_driver.core.biases import BiasError
     from evspec_driver.core.calibration import CalibrationError
     from evspec_driver.core.projector import ProjectorError
     try:
         summary = run(args)
-    except (UsageError, BiasError, CalibrationError, ProjectorError) as exc:
+    except (UsageError, BiasError, CalibrationError, ProjectorError, BagError) as exc:
         parser.exit(2, f'rig_sim: error: {exc}\n')
     print(json.dumps(summary), flush=True)
     return 0
