@@ -64,12 +64,19 @@ def _median_seconds(function, repeats):
 
 
 def default_prophesee_data_dir():
-    """``$EVSPEC_PROPHESEE_DATA`` or ``<repo>/../shared/data/prophesee`` (may not exist)."""
+    """Folder of the real Prophesee samples (may not exist).
+
+    ``$EVSPEC_PROPHESEE_DATA``, else ``../shared/data/prophesee`` beside the repository
+    (``$EVSPEC_ROOT`` from env.sh, the source checkout this file is in, or the working
+    directory), whichever exists first.
+    """
     from_env = os.environ.get('EVSPEC_PROPHESEE_DATA')
     if from_env:
         return Path(from_env)
-    # core/ -> evspec_driver/ -> evspec_driver (package dir) -> repo root
-    return Path(__file__).resolve().parents[3] / '..' / 'shared' / 'data' / 'prophesee'
+    roots = [Path(os.environ['EVSPEC_ROOT'])] if os.environ.get('EVSPEC_ROOT') else []
+    roots += [Path(__file__).resolve().parents[3], Path.cwd()]
+    candidates = [root.resolve().parent / 'shared' / 'data' / 'prophesee' for root in roots]
+    return next((c for c in candidates if c.is_dir()), candidates[0])
 
 
 def benchmark_codecs(frames=6, repeats=5, data_dir=None, backend=None):

@@ -236,16 +236,6 @@ def bench_record(env, domain_id, scene, factors, frames, seconds):
             'zero_loss_mev_s': best['sustained_mev_s'] if best else 0.0}
 
 
-def _shared_sample(name):
-    """Find ``../shared/data/prophesee/<name>`` from the env or the working directory."""
-    candidates = []
-    if os.environ.get('EVSPEC_PROPHESEE_DATA'):
-        candidates.append(Path(os.environ['EVSPEC_PROPHESEE_DATA']) / name)
-    for base in (Path(os.environ.get('EVSPEC_ROOT', '.')), Path.cwd()):
-        candidates.append(base.resolve().parent / 'shared' / 'data' / 'prophesee' / name)
-    return next((c for c in candidates if c.exists()), candidates[-1])
-
-
 def main(argv=None):
     """Entry point of ``ros2 run evspec_driver stream_bench``."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
@@ -269,7 +259,8 @@ def main(argv=None):
         result['sim'] = bench_sim(env, args.domain_id, args.seconds, args.scene)
         print('sim:', result['sim'], flush=True)
     if 'raw' in args.only:
-        raw = args.raw or str(_shared_sample('evt2_sample.raw'))
+        from evspec_driver.core.codec_bench import default_prophesee_data_dir
+        raw = args.raw or str(default_prophesee_data_dir() / 'evt2_sample.raw')
         if Path(raw).exists():
             result['raw'] = bench_raw(env, args.domain_id, raw, args.seconds)
         else:
