@@ -10,14 +10,20 @@
   <buildtool_depend>ament_python</buildtool_depend>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>evspec_msgs</exec_depend>
   <exec_depend>evspec_driver</exec_depend>
+  <exec_depend>evspec_depth</exec_depend>
+  <exec_depend>evspec_spectral</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-skimage</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <!-- PyTorch (CPU) is needed only by seg_train and the training tests (pip install
+       torch==2.13.0); runtime inference is numpy. -->
 
   <test_depend>python3-pytest</test_depend>
 

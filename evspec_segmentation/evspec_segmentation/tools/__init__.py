@@ -1,0 +1,1 @@
+"""Console tools of evspec_segmentation (seg_train, seg_eval)."""

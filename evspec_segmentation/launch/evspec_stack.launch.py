@@ -1,0 +1,48 @@
+"""Launch the whole evspec stack: driver -> depth -> spectral -> segmentation.
+
+Virtual rig: ``ros2 launch evspec_segmentation evspec_stack.launch.py``.
+Bag replay: add ``backend:=bag input_path:=<bag> use_sim_time:=true``.
+A real camera: ``with_driver:=false`` and run metavision_driver in the same namespace;
+depth and spectral subscribe to its event_camera_msgs/EventPacket on ``events``.
+
+All topics are relative, so ``namespace:=/drone1/evspec`` moves the whole rig.
+"""
+
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+ARGUMENTS = {
+    'namespace': ('', 'namespace of every evspec node and topic'),
+    'with_driver': ('true', 'start evspec_driver/driver_node (false: use a real camera)'),
+    'backend': ('sim', 'driver backend: sim, raw or bag'),
+    'input_path': ('', 'raw: RAW/DAT file; bag: bag folder'),
+    'calibration': ('portable', 'rig calibration: portable, lab or a YAML path'),
+    'scene': ('canopy', 'sim: virtual-rig scene'),
+    'use_sim_time': ('false', 'follow /clock (bag replay)'),
+}
+
+
+def generate_launch_description():
+    """Declare the arguments and the four nodes."""
+    config = {name: LaunchConfiguration(name) for name in ARGUMENTS}
+    common = {'use_sim_time': config['use_sim_time']}
+    namespace = config['namespace']
+    return LaunchDescription([
+        *[DeclareLaunchArgument(name, default_value=default, description=text)
+          for name, (default, text) in ARGUMENTS.items()],
+        Node(package='evspec_driver', executable='driver_node', namespace=namespace,
+             condition=IfCondition(config['with_driver']), output='screen',
+             parameters=[common, {'backend': config['backend'],
+                                  'input_path': config['input_path'],
+                                  'calibration': config['calibration'],
+                                  'scene': config['scene']}]),
+        Node(package='evspec_depth', executable='depth_node', namespace=namespace,
+             output='screen', parameters=[common, {'calibration': config['calibration']}]),
+        Node(package='evspec_spectral', executable='spectral_node', namespace=namespace,
+             output='screen', parameters=[common, {'calibration': config['calibration']}]),
+        Node(package='evspec_segmentation', executable='segmentation_node',
+             namespace=namespace, output='screen', parameters=[common]),
+    ])
