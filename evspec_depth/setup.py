@@ -25,6 +25,11 @@ setup(
     entry_points={
         'console_scripts': [
             'depth_node = evspec_depth.depth_node:main',
+            'depth_offline = evspec_depth.tools.depth_offline:main',
+            'depth_eval = evspec_depth.tools.depth_eval:main',
+            'depth_bench = evspec_depth.tools.depth_bench:main',
+            'depth_report = evspec_depth.tools.depth_report:main',
+            'depth_calibrate = evspec_depth.tools.depth_calibrate:main',
         ],
     },
 )

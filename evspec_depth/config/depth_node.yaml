@@ -1,8 +1,27 @@
 # Default parameters of depth_node (ros2 run evspec_depth depth_node --ros-args --params-file ...)
+# Ranges and units: evspec_depth/README.md (parameters table).
 evspec_depth:
   ros__parameters:
     calibration: portable
-    time_map_statistic: mean
+    frame_id: ''
+    time_statistic: first
     min_depth_m: 0.2
     max_depth_m: 3.0
+    refine: true
+    refine_half_window: 5
+    outlier_filter: true
+    min_support: 1
+    per_pixel_latency: true
+    layer_split: true
+    latency_block_px: 16
+    reflectance_max: 1.0
+    latency_tolerance_us: 4.0
+    use_triggers: true
+    scan_tail_us: 600.0
+    gap_us: 1500.0
+    nominal_depth_m: 1.0
+    queue_size: 2
     organized_cloud: true
+    publish_points: true
+    event_camera_topic: event_camera/events
+    backend: ''

@@ -1,17 +1,83 @@
-"""depth_node: event-based structured light to REP 118 depth images and PointCloud2.
+"""depth_node: event-based structured light → REP 118 depth images and point clouds.
 
-Status (issue 2): the node starts, declares its parameters and publishes a 1 Hz diagnostic
-saying it is idle. Subscribing to ``events`` / ``rig_state`` and publishing ``depth/image``,
-``depth/points`` and ``depth/camera_info`` land with issue 5.
+Subscribes ``events`` (evspec_msgs/EventPacket, best effort), ``event_camera/events``
+(event_camera_msgs/EventPacket, only when that package is importable), ``rig_state``
+(latched), ``camera_info`` (latched) and, optionally, ``spectral/rgb`` (rgb8, colours the
+cloud). Publishes ``depth/image`` (32FC1 [m], NaN = none), ``depth/points`` (PointCloud2
+x y z [+ rgb]) and ``depth/camera_info``, all sensor-data QoS, with the header of the
+scan's last packet, plus 1 Hz ``/diagnostics``.
+
+Threads: the events callback only validates a packet and queues it (bounded: beyond
+``intake_packets`` the oldest is dropped and counted). A worker thread decodes the queued
+packets, cuts scans (:class:`~.core.stream.DepthStream`) and turns every completed scan
+into depth (numba kernels release the GIL) and messages right away; completed scans it
+cannot reach wait in a bounded queue (``queue_size``; when full the oldest is dropped and
+counted); a completed scan is also dropped (counted) while more than
+``SKIP_BACKLOG_PACKETS`` newer packets wait, so that under overload the latency stays
+bounded and the newest scan is the one processed. Bad input is counted, logged (throttled)
+and dropped. A jump back in sensor time or node time (bag loop) resets the scan state with
+one warning.
 """
 
+import collections
+import threading
+import time
+from dataclasses import dataclass
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-from evspec_driver.ros_utils import (declare_bool, declare_float, declare_str,
-                                     diagnostic_array, run_node)
+from evspec_depth import conversions as conv
+from evspec_depth.core.pipeline import DepthConfig, DepthConfigError
+from evspec_depth.core.stream import DepthStream, PacketDecoder, PacketError
+from evspec_depth.core.time_map import TIME_STATISTICS
+from evspec_driver.conversions import PacketFormatError, packet_words
+from evspec_driver.core.calibration import load_calibration
+from evspec_driver.ros_utils import (SENSOR_QOS, declare_bool, declare_float, declare_int,
+                                     declare_str, diagnostic_array, events_qos, latched_qos,
+                                     reliable_qos, run_node)
+from evspec_msgs.msg import EventPacket, RigState
 
-TIME_MAP_STATISTICS = ('first', 'last', 'mean', 'median')
+try:  # the ROS event-camera ecosystem's packet (metavision_driver); optional
+    from event_camera_msgs.msg import EventPacket as EcosystemEventPacket
+except ImportError:  # pragma: no cover - depends on the installation
+    EcosystemEventPacket = None
+
+LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
+                   'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
+                   'layer_split', 'latency_block_px', 'reflectance_max',
+                   'latency_tolerance_us')
+CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
+THROTTLE_S = 5.0
+INTAKE_PACKETS = 4000             # 4 s of 1 ms packets
+SKIP_BACKLOG_PACKETS = 12         # a scan with this much newer data waiting is skipped
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Read-only parameters of the node (units in the names)."""
+
+    calibration: str
+    frame_id: str
+    use_triggers: bool
+    scan_tail_us: float
+    gap_us: float
+    nominal_depth_m: float
+    queue_size: int
+    organized_cloud: bool
+    publish_points: bool
+    event_camera_topic: str
+    backend: str
+
+
+@dataclass
+class _Token:
+    """What the events callback remembers of a packet: header and receive time."""
+
+    header: object
+    received: float
 
 
 class DepthNode(Node):
@@ -19,30 +85,370 @@ class DepthNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__('evspec_depth', **kwargs)
-        self.calibration = declare_str(self, 'calibration', 'portable',
-                                       'rig calibration: shipped name or YAML path',
-                                       read_only=True)
-        self.time_map_statistic = declare_str(
-            self, 'time_map_statistic', 'mean',
-            f'per-pixel scan time from its ON events: {"/".join(TIME_MAP_STATISTICS)}')
-        if self.time_map_statistic not in TIME_MAP_STATISTICS:
-            raise ValueError(f'parameter time_map_statistic={self.time_map_statistic!r}: '
-                             f'expected one of {TIME_MAP_STATISTICS}')
-        self.min_depth_m = declare_float(self, 'min_depth_m', 0.2, 0.05, 10.0,
-                                         'nearer points are invalid (NaN) [m]')
-        self.max_depth_m = declare_float(self, 'max_depth_m', 3.0, 0.1, 50.0,
-                                         'farther points are invalid (NaN) [m]')
-        self.organized_cloud = declare_bool(self, 'organized_cloud', True,
-                                            'depth/points as H x W (true) or dense (false)')
-        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.node_config, depth_config = self._declare_parameters()
+        self.calibration = load_calibration(self.node_config.calibration)
+        cam = self.calibration.camera
+        self.width, self.height = int(cam.width), int(cam.height)
+        self.stream = DepthStream(self.calibration, depth_config,
+                                  use_triggers=self.node_config.use_triggers,
+                                  tail_us=self.node_config.scan_tail_us,
+                                  gap_us=self.node_config.gap_us,
+                                  nominal_depth_m=self.node_config.nominal_depth_m)
+        self.decoder = PacketDecoder(self.width, self.height)
+        self.geometry = self.stream.estimator.geometry
+        self.frame_id = self.node_config.frame_id or cam.frame_id or \
+            'evspec_camera_optical_frame'
+        self.counters = collections.Counter()
+        self._stream_lock = threading.Lock()
+        self._queue = collections.deque()     # completed scans (worker thread only)
+        self._intake = collections.deque()    # validated packets from the callback
+        self._queue_ready = threading.Condition()
+        self._stop = threading.Event()
+        self._pending_config = None
+        self._throttle = {}
+        self._last_clock_ns = None
+        self._rgb = None
+        self._camera_info = None
+        self.process_ms = collections.deque(maxlen=300)
+        self.latency_ms = collections.deque(maxlen=300)
+        self.fill_rates = collections.deque(maxlen=300)
+        self._rate_window = (time.monotonic(), 0)
+
+        self._image_pub = self.create_publisher(Image, 'depth/image', SENSOR_QOS)
+        self._points_pub = self.create_publisher(PointCloud2, 'depth/points', SENSOR_QOS)
+        self._info_pub = self.create_publisher(CameraInfo, 'depth/camera_info', SENSOR_QOS)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(100))
+        if EcosystemEventPacket is not None and self.node_config.event_camera_topic:
+            self.create_subscription(EcosystemEventPacket, self.node_config.event_camera_topic,
+                                     self._on_events, events_qos(100))
+        self.create_subscription(RigState, 'rig_state', self._on_rig_state, latched_qos(16))
+        self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info,
+                                 latched_qos(1))
+        self.create_subscription(Image, 'spectral/rgb', self._on_rgb, reliable_qos(1))
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_timer(1.0, self._publish_diagnostics)
-        self.get_logger().info('ready (idle skeleton; see module docstring)')
+        self._worker = threading.Thread(target=self._work, name='depth_worker', daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f'ready: calibration={self.calibration.name} {self.width}x{self.height}, '
+            f'time_statistic={depth_config.time_statistic}, '
+            f'backend={self.stream.estimator.backend}, '
+            f'event_camera_msgs={"yes" if EcosystemEventPacket is not None else "no"}')
+
+    # --- parameters --------------------------------------------------------------------
+
+    def _declare_parameters(self):
+        d = DepthConfig()
+        statistic = declare_str(self, 'time_statistic', d.time_statistic,
+                                'per-pixel scan time from its ON events: '
+                                f'{"/".join(TIME_STATISTICS)}')
+        values = {
+            'time_statistic': statistic,
+            'min_depth_m': declare_float(self, 'min_depth_m', d.min_depth_m, 0.05, 10.0,
+                                         'nearer points are invalid (NaN) [m]'),
+            'max_depth_m': declare_float(self, 'max_depth_m', d.max_depth_m, 0.1, 50.0,
+                                         'farther points are invalid (NaN) [m]'),
+            'refine': declare_bool(self, 'refine', d.refine,
+                                   'sub-line fit along columns (robust local line fit)'),
+            'refine_half_window': declare_int(self, 'refine_half_window',
+                                              d.refine_half_window, 1, 50,
+                                              'rows each side in the sub-line fit [px]'),
+            'outlier_filter': declare_bool(self, 'outlier_filter', d.outlier_filter,
+                                           'drop pixels with too few agreeing neighbours'),
+            'min_support': declare_int(self, 'min_support', d.min_support, 0, 8,
+                                       '8-neighbours within refine_jump_lines a pixel needs'),
+            'per_pixel_latency': declare_bool(self, 'per_pixel_latency',
+                                              d.per_pixel_latency,
+                                              'correct each pixel latency for its distance'),
+            'layer_split': declare_bool(self, 'layer_split', d.layer_split,
+                                        'second latency per block for a second depth layer'),
+            'latency_block_px': declare_int(self, 'latency_block_px', d.latency_block_px, 4,
+                                            128, 'block size of the latency field [px]'),
+            'reflectance_max': declare_float(self, 'reflectance_max', d.reflectance_max,
+                                             0.001, 10.0, 'brightest surface expected, '
+                                             'relative to a 99 % panel (latency floor) [1]'),
+            'latency_tolerance_us': declare_float(self, 'latency_tolerance_us',
+                                                  d.latency_tolerance_us, 0.0, 100.0,
+                                                  'latency allowed below the floor [us]'),
+        }
+        backend = declare_str(self, 'backend', '', 'depth kernels: numba, numpy or empty '
+                              '(auto)', read_only=True)
+        node = NodeConfig(
+            calibration=declare_str(self, 'calibration', 'portable',
+                                    'rig calibration: shipped name or YAML path',
+                                    read_only=True),
+            frame_id=declare_str(self, 'frame_id', '', 'frame of the outputs; empty = the '
+                                 "packets' frame (else the calibration's)", read_only=True),
+            use_triggers=declare_bool(self, 'use_triggers', True, 'cut scans at EXT_TRIGGER '
+                                      'edges (false: blanking gaps)', read_only=True),
+            scan_tail_us=declare_float(self, 'scan_tail_us', 600.0, 50.0, 3600.0,
+                                       'a scan closes this long after its active part '
+                                       '(latency tail) [us]', read_only=True),
+            gap_us=declare_float(self, 'gap_us', 1500.0, 200.0, 3600.0,
+                                 'blanking gap that separates trigger-less scans [us]',
+                                 read_only=True),
+            nominal_depth_m=declare_float(self, 'nominal_depth_m', 1.0, 0.2, 10.0,
+                                          'trigger-less start-up: depth assumed for the '
+                                          'first lit row [m]', read_only=True),
+            queue_size=declare_int(self, 'queue_size', 2, 1, 64, 'scans waiting for the '
+                                   'worker; beyond, the oldest is dropped and counted',
+                                   read_only=True),
+            organized_cloud=declare_bool(self, 'organized_cloud', True,
+                                         'depth/points as H x W (true) or dense (false)',
+                                         read_only=True),
+            publish_points=declare_bool(self, 'publish_points', True,
+                                        'publish depth/points', read_only=True),
+            event_camera_topic=declare_str(self, 'event_camera_topic', 'event_camera/events',
+                                           'event_camera_msgs/EventPacket topic (used when '
+                                           'that package is importable; empty = off)',
+                                           read_only=True),
+            backend=backend)
+        try:
+            config = DepthConfig(backend=backend or None, **values).validated()
+        except (DepthConfigError, ValueError) as error:
+            raise ValueError(f'parameter {error}') from None
+        return node, config
+
+    def _candidate_config(self, parameters):
+        current = self.stream.estimator.config
+        changes = {p.name: p.value for p in parameters if p.name in LIVE_PARAMETERS}
+        return current.with_changes(**changes) if changes else current
+
+    def _validate_parameters(self, parameters):
+        try:
+            self._candidate_config(parameters)
+        except (DepthConfigError, ValueError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters):
+        if any(p.name in LIVE_PARAMETERS for p in parameters):
+            self._pending_config = self._candidate_config(parameters)
+
+    # --- input callbacks ---------------------------------------------------------------
+
+    def _warn(self, key, text, error=False):
+        """Log ``text`` at most once per THROTTLE_S for ``key``."""
+        now = time.monotonic()
+        if now - self._throttle.get(key, -1e9) < THROTTLE_S:
+            return
+        self._throttle[key] = now
+        if error:
+            self.get_logger().error(text)
+        else:
+            self.get_logger().warning(text)
+
+    def _on_events(self, msg):
+        received = time.monotonic()
+        try:
+            words = packet_words(msg)
+        except PacketFormatError as error:
+            self.counters['bad_packets'] += 1
+            self._warn('bad_packet', f'dropped an event packet: {error} '
+                       f'({self.counters["bad_packets"]} so far)')
+            return
+        if msg.width and msg.height and (msg.width, msg.height) != (self.width, self.height):
+            self.counters['geometry_mismatch'] += 1
+            self._warn('geometry', f'dropped an event packet of {msg.width}x{msg.height}: '
+                       f'the calibration {self.calibration.name!r} is '
+                       f'{self.width}x{self.height} ({self.counters["geometry_mismatch"]} '
+                       'so far)', error=True)
+            return
+        self.counters['packets'] += 1
+        if msg.seq and self._last_seq is not None and msg.seq > self._last_seq + 1:
+            self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
+        self._last_seq = int(msg.seq)
+        now_ns = self.get_clock().now().nanoseconds
+        jumped = self._last_clock_ns is not None and now_ns < self._last_clock_ns - CLOCK_JUMP_NS
+        self._last_clock_ns = now_ns
+        with self._queue_ready:
+            if len(self._intake) >= INTAKE_PACKETS:
+                self._intake.popleft()
+                self.counters['dropped_packets'] += 1
+            self._intake.append((words, msg.encoding, msg.header, received, jumped))
+            self._queue_ready.notify()
+
+    def _ingest(self, words, encoding, header, received, jumped):
+        """Decode one queued packet and cut scans (worker thread)."""
+        if jumped:
+            self._reset('node time jumped back (bag loop?)')
+        try:
+            events, triggers = self.decoder.decode(words.view('u1'), encoding)
+        except PacketError as error:
+            self.counters['bad_packets'] += 1
+            self._warn('bad_packet', f'dropped an event packet: {error}')
+            return
+        with self._stream_lock:
+            scans, reset = self.stream.push(events, triggers, _Token(header, received))
+        if reset:
+            self.counters['resets'] += 1
+            self.get_logger().warning('sensor time went backwards (bag loop or replay '
+                                      'restart): scan state reset')
+        for scan in scans:
+            self._enqueue(scan)
+
+    _last_seq = None
+
+    def _reset(self, why):
+        with self._stream_lock:
+            self.stream.assembler.reset()
+        self.decoder.reset()
+        self._last_seq = None
+        self.counters['resets'] += 1
+        self.get_logger().warning(f'{why}: scan state reset')
+
+    def _on_rig_state(self, msg):
+        with self._stream_lock:
+            self.stream.timeline.add(int(msg.effective_time_us), int(msg.projector_mode),
+                                     float(msg.power))
+
+    def _on_camera_info(self, msg):
+        if (msg.width, msg.height) != (self.width, self.height):
+            self.counters['camera_info_mismatch'] += 1
+            self._warn('camera_info', f'camera_info is {msg.width}x{msg.height}, the '
+                       f'calibration {self.width}x{self.height}: using the calibration',
+                       error=True)
+        self._camera_info = msg
+
+    def _on_rgb(self, msg):
+        try:
+            rgb = conv.image_to_numpy(msg)
+        except conv.ConversionError as error:
+            self.counters['bad_rgb'] += 1
+            self._warn('rgb', f'ignored a spectral/rgb image: {error}')
+            return
+        if msg.encoding != 'rgb8' or rgb.shape[:2] != (self.height, self.width):
+            self.counters['bad_rgb'] += 1
+            self._warn('rgb', f'ignored a spectral/rgb image {msg.encoding} '
+                       f'{msg.width}x{msg.height} (need rgb8 {self.width}x{self.height})')
+            return
+        self._rgb = rgb.copy()
+
+    def _enqueue(self, scan):
+        """Queue a completed scan (worker thread); beyond ``queue_size`` drop the oldest."""
+        while len(self._queue) >= self.node_config.queue_size:
+            self._queue.popleft()
+            self.counters['dropped_scans'] += 1
+        self._queue.append(scan)
+
+    # --- worker ------------------------------------------------------------------------
+
+    def _work(self):
+        while not self._stop.is_set():
+            with self._queue_ready:
+                while not self._intake and not self._queue and not self._stop.is_set():
+                    self._queue_ready.wait(0.1)
+                if self._stop.is_set():
+                    return
+                packet = self._intake.popleft() if self._intake and not self._queue else None
+            try:
+                if packet is not None:
+                    self._ingest(*packet)
+                    continue
+                scan = self._queue.popleft()
+                if len(self._intake) > SKIP_BACKLOG_PACKETS and scan.events.size:
+                    self.counters['dropped_scans'] += 1     # a newer scan is on its way
+                    continue
+                self._process(scan)
+            except Exception as error:  # noqa: BLE001 - never let the worker die
+                if self._stop.is_set():
+                    return
+                self.counters['processing_errors'] += 1
+                self._warn('processing', f'{type(error).__name__}: {error}', error=True)
+
+    def _process(self, scan):
+        if self._pending_config is not None:
+            config, self._pending_config = self._pending_config, None
+            self.stream.estimator.reconfigure(config)
+        if not scan.events.size:
+            self.counters['empty_scans'] += 1
+            self._warn('empty', f'scan {scan.index} has no events (projector off or '
+                       'covered?)')
+            return
+        t0 = time.perf_counter()
+        if scan.origin_source == 'gap':
+            with self._stream_lock:
+                result = self.stream.depth(scan)
+        else:
+            result = self.stream.depth(scan)
+        if result is None:
+            self.counters['empty_scans'] += 1
+            return
+        token = scan.tokens[-1] if scan.tokens else None
+        header = self._output_header(token)
+        # the image first: cloud building must not delay it
+        self._image_pub.publish(conv.depth_image_msg(result.depth, header))
+        self.counters['scans'] += 1
+        self.process_ms.append(1e3 * (time.perf_counter() - t0))
+        if token is not None:
+            self.latency_ms.append(1e3 * (time.monotonic() - token.received))
+        self._info_pub.publish(conv.camera_info_msg(self.calibration, header))
+        # lazy: no cloud (≈ 5 MB) is built while nobody listens
+        if self.node_config.publish_points and self._points_pub.get_subscription_count():
+            self._points_pub.publish(conv.pointcloud_msg(
+                result.depth, self.geometry.ray_x, self.geometry.ray_y, header,
+                organized=self.node_config.organized_cloud, rgb=self._rgb))
+        lit = result.stats['pixels_with_events']
+        self.fill_rates.append(result.stats['valid'] / lit if lit else 0.0)
+        if self._camera_info is None:
+            self._warn('no_camera_info', 'no camera_info received yet: using the '
+                       f'calibration {self.calibration.name!r} for the intrinsics')
+
+    def _output_header(self, token):
+        from std_msgs.msg import Header
+        header = Header()
+        if token is not None:
+            header.stamp = token.header.stamp
+            header.frame_id = self.node_config.frame_id or token.header.frame_id or \
+                self.frame_id
+        else:
+            header.stamp = self.get_clock().now().to_msg()
+            header.frame_id = self.frame_id
+        return header
+
+    # --- diagnostics and shutdown ------------------------------------------------------
 
     def _publish_diagnostics(self):
-        self._diagnostics.publish(diagnostic_array(
-            self, 'depth', DiagnosticStatus.WARN,
-            'idle: depth from events lands with issue 5',
-            {'calibration': self.calibration, 'time_map_statistic': self.time_map_statistic}))
+        now = time.monotonic()
+        then, scans_then = self._rate_window
+        scans = self.counters['scans']
+        self._rate_window = (now, scans)
+        rate = (scans - scans_then) / max(now - then, 1e-6)
+        level = DiagnosticStatus.OK
+        problems = ('bad_packets', 'geometry_mismatch', 'dropped_scans', 'dropped_packets',
+                    'processing_errors', 'camera_info_mismatch')
+        if any(self.counters[k] for k in problems):
+            level = DiagnosticStatus.WARN
+        values = {'scans_per_s': round(rate, 2), 'scans': scans}
+        for name, series in (('processing_ms', self.process_ms),
+                             ('latency_ms', self.latency_ms)):
+            if series:
+                ordered = sorted(series)
+                values[f'{name}_median'] = round(ordered[len(ordered) // 2], 2)
+                values[f'{name}_p95'] = round(ordered[int(0.95 * (len(ordered) - 1))], 2)
+        if self.fill_rates:
+            values['fill_rate'] = round(self.fill_rates[-1], 4)
+        for key in ('packets', 'lost_packets', 'bad_packets', 'geometry_mismatch',
+                    'dropped_packets', 'dropped_scans', 'empty_scans', 'resets',
+                    'processing_errors', 'camera_info_mismatch', 'bad_rgb'):
+            values[key] = self.counters[key]
+        with self._stream_lock:
+            values.update({f'scans_{k}': v for k, v in self.stream.assembler.counters.items()})
+        values.update({f'decoder_{k}': v for k, v in self.decoder.counters().items()})
+        values['camera_info'] = 'received' if self._camera_info is not None else 'missing'
+        values['intake_backlog_packets'] = len(self._intake)
+        message = 'running' if scans else 'waiting for scans'
+        self._diagnostics_pub.publish(diagnostic_array(self, 'depth', level, message, values))
+
+    def destroy_node(self):
+        self._stop.set()
+        with self._queue_ready:
+            self._queue_ready.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(2.0)
+        return super().destroy_node()
 
 
 def main(args=None):

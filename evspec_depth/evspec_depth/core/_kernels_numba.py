@@ -1,0 +1,575 @@
+"""numba kernels of the depth pipeline (same algorithms as the numpy paths in the modules).
+
+Each kernel is one pass over events or pixels where the numpy path needs several full-array
+temporaries. ``nogil=True`` so that a node can run a scan on a worker thread while its
+executor keeps spinning. Float modulo is written as ``x − p·floor(x/p)``: numba's ``%`` on
+floats follows Python's sign rules through a slow path (≈ 15 ns per call here).
+Importing this module raises ``ImportError`` without numba; the pipeline then uses numpy
+(``core.backend.resolve_backend``).
+"""
+
+import math
+
+import numba
+import numpy as np
+
+STAT_FIRST, STAT_LAST, STAT_MEAN, STAT_ROBUST_MEAN = 0, 1, 2, 3
+
+_jit = numba.njit(cache=True, nogil=True, error_model='numpy')
+
+
+@_jit
+def time_map(t, x, y, p, origin_us, window_us, width, height, statistic, cluster_us,
+             out_time, out_count):
+    """Per-pixel scan time [µs since ``origin_us``] of the ON events in the window.
+
+    ``out_time`` (H·W) float32 is overwritten (NaN = no ON event), ``out_count`` (H·W)
+    uint16 counts the ON events used. Returns ``(used, out_of_bounds, outside_window)``.
+    """
+    npix = width * height
+    out_time[:] = np.nan
+    out_count[:] = 0
+    acc = np.zeros(npix if statistic >= STAT_MEAN else 0, np.float64)
+    used = 0
+    oob = 0
+    outside = 0
+    window = np.int64(math.ceil(window_us))
+    for i in range(t.size):
+        if p[i] == 0:
+            continue
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        if xi >= width or yi >= height:
+            oob += 1
+            continue
+        dt = t[i] - origin_us
+        if dt < 0 or dt >= window:
+            outside += 1
+            continue
+        rel = np.float32(dt)
+        j = yi * width + xi
+        c = out_count[j]
+        if statistic == STAT_FIRST:
+            if c == 0 or rel < out_time[j]:
+                out_time[j] = rel
+        elif statistic == STAT_LAST:
+            if c == 0 or rel > out_time[j]:
+                out_time[j] = rel
+        else:
+            if c == 0:
+                out_time[j] = rel          # the first ON: the robust mean's fallback
+                acc[j] = 0.0
+            acc[j] += rel
+        if c < 65535:
+            out_count[j] = c + 1
+        used += 1
+    if statistic >= STAT_MEAN:
+        for j in range(npix):
+            if out_count[j] > 1:
+                m = acc[j] / out_count[j]
+                if statistic == STAT_MEAN:
+                    out_time[j] = m
+                else:
+                    acc[j] = m
+        if statistic == STAT_ROBUST_MEAN:
+            sums = np.zeros(npix, np.float64)
+            counts = np.zeros(npix, np.int32)
+            for i in range(t.size):
+                if p[i] == 0:
+                    continue
+                xi = np.int64(x[i])
+                yi = np.int64(y[i])
+                if xi >= width or yi >= height:
+                    continue
+                dt = t[i] - origin_us
+                if dt < 0 or dt >= window:
+                    continue
+                j = yi * width + xi
+                if out_count[j] > 1 and abs(np.float64(dt) - acc[j]) <= cluster_us:
+                    sums[j] += dt
+                    counts[j] += 1
+            for j in range(npix):
+                if out_count[j] > 1 and counts[j] > 0:
+                    out_time[j] = sums[j] / counts[j]
+    return used, oob, outside
+
+
+@_jit
+def block_hough(tmap, phase_even, phase_odd, scan_start_us, line_period_us, block, nbx,
+                row_step, hist, tsum, tcount):
+    """Histogram per block of every pixel's two latency candidates modulo two line periods.
+
+    ``tmap``, ``phase_*`` (H, W) float32; every ``row_step``-th column votes (all rows:
+    consecutive rows see lines of both parities, which the alias test needs).
+    ``hist`` (blocks, nbins) float32, ``tsum`` (blocks) float64, ``tcount`` (blocks) int32
+    are overwritten.
+    """
+    height, width = tmap.shape
+    nbins = hist.shape[1]
+    period = 2.0 * line_period_us
+    inv_period = 1.0 / period
+    hist[:, :] = 0.0
+    tsum[:] = 0.0
+    tcount[:] = 0
+    for v in range(height):
+        brow = (v // block) * nbx
+        for u in range(0, width, row_step):
+            tv = tmap[v, u]
+            if not (tv == tv):
+                continue
+            b = brow + u // block
+            a0 = tv - scan_start_us - phase_even[v, u]
+            a1 = tv - scan_start_us - phase_odd[v, u] - line_period_us
+            f0 = a0 * inv_period
+            f1 = a1 * inv_period
+            i0 = int((f0 - math.floor(f0)) * nbins)
+            i1 = int((f1 - math.floor(f1)) * nbins)
+            if i0 >= nbins:
+                i0 = nbins - 1
+            if i1 >= nbins:
+                i1 = nbins - 1
+            hist[b, i0] += 1.0
+            hist[b, i1] += 1.0
+            tsum[b] += tv
+            tcount[b] += 1
+
+
+@_jit
+def block_peaks(hist, period, alias_ratio, out_c1, out_c2, out_tie):
+    """Per block: the main peak of the circularly smoothed votes, its alias, a tie flag.
+
+    Smoothing [0.25, 0.6, 1, 0.6, 0.25]; the alias is the best bin within ±2 of the main
+    peak + half the bins (``L + T``); values refined by a parabola, in µs in
+    ``[0, period)``; ``out_tie`` when the alias reaches ``alias_ratio`` of the peak.
+    """
+    nblocks, nbins = hist.shape
+    hs = np.empty(nbins)
+    pad = np.empty(nbins + 4)
+    for b in range(nblocks):
+        for i in range(nbins):
+            pad[i + 2] = hist[b, i]
+        pad[0] = hist[b, nbins - 2]
+        pad[1] = hist[b, nbins - 1]
+        pad[nbins + 2] = hist[b, 0]
+        pad[nbins + 3] = hist[b, 1]
+        for i in range(nbins):
+            hs[i] = (pad[i + 2] + 0.6 * (pad[i + 1] + pad[i + 3])
+                     + 0.25 * (pad[i] + pad[i + 4]))
+        peak = 0
+        for i in range(1, nbins):
+            if hs[i] > hs[peak]:
+                peak = i
+        half = nbins // 2
+        best = peak + half - 2
+        best = best - nbins if best >= nbins else best
+        for d in range(-1, 3):
+            j = peak + half + d
+            j = j - nbins if j >= nbins else j
+            if hs[j] > hs[best]:
+                best = j
+        for which in range(2):
+            p = peak if which == 0 else best
+            y0 = hs[p - 1 if p > 0 else nbins - 1]
+            y1 = hs[p]
+            y2 = hs[p + 1 if p < nbins - 1 else 0]
+            den = y0 - 2.0 * y1 + y2
+            delta = 0.5 * (y0 - y2) / den if den < 0.0 else 0.0
+            if delta > 0.5:
+                delta = 0.5
+            elif delta < -0.5:
+                delta = -0.5
+            value = (p + delta + 0.5) / nbins * period
+            if which == 0:
+                out_c1[b] = value
+            else:
+                out_c2[b] = value
+        out_tie[b] = hs[best] > alias_ratio * hs[peak]
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _nearest_pass(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_period):
+    """Return (line as float, residual [µs]) of the pass whose predicted time is nearest.
+
+    Uniform line starts (``scan_start + k·T``). Straight-line arithmetic only: LLVM
+    vectorises it; a table gather or a loop over parities here costs ~6–15× more.
+    """
+    ke = 2.0 * math.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
+    ko = 2.0 * math.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
+                          + 0.5) + 1.0
+    re = tc - (scan_start_us + ke * line_period_us + phase_even)
+    ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
+    if abs(re) <= abs(ro):
+        return ke, re
+    return ko, ro
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _depth_of_line(line, ray_a, ray_b, line_centre, inv_focal, alpha, beta):
+    b = (line - line_centre) * inv_focal
+    return (alpha + beta * b) / (ray_a + ray_b * b)
+
+
+@_jit
+def decode_lines(tmap, latency, inverse_reflectance, law_offset, law_coeff, phase_even,
+                 phase_odd, scan_start_us, line_period_us, lines, line_centre, line_focal,
+                 alpha, beta, ray_a, ray_b, ray_norm2, ray_dot_centre, centre_norm2,
+                 out_line, out_resid, out_depth):
+    """Integer projector line of every pixel: the pass whose predicted time is nearest.
+
+    ``latency`` (H, W) float32: the block latency field [µs]. ``inverse_reflectance``
+    (H, W) float32 [1/m²] or empty (no per-pixel correction): ``1/q`` of the block's
+    surface, ``q`` = relative photocurrent × squared projector distance; then a first
+    decode with the block latency gives the pixel's squared projector distance ``d²`` (±1
+    line is plenty) and the pixel's latency is the one-term law at ``I = q / d²``:
+    ``law_offset + law_coeff · d²/q``. Uniform line starts; straight-line code so that
+    LLVM vectorises it (the numpy path covers laws of higher order and per-line offsets).
+    ``out_line`` int32 (-1 = none), ``out_resid`` float32 [µs] measured − predicted,
+    ``out_depth`` float32 [m] depth of the integer line (NaN = none).
+    """
+    height, width = tmap.shape
+    correct = inverse_reflectance.size > 0
+    period = line_period_us
+    inv_period = 1.0 / period
+    inv_focal = 1.0 / line_focal
+    top = lines - 1.0
+    if correct:
+        for v in range(height):
+            for u in range(width):
+                tv = np.float64(tmap[v, u])
+                pe = np.float64(phase_even[v, u])
+                po = np.float64(phase_odd[v, u])
+                k, r = _nearest_pass(tv - latency[v, u], pe, po, scan_start_us, period,
+                                     inv_period)
+                z = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                   alpha, beta)
+                d2 = z * z * ray_norm2[v, u] - 2.0 * z * ray_dot_centre[v, u] + centre_norm2
+                lat = law_offset + law_coeff * d2 * inverse_reflectance[v, u]
+                k2, r2 = _nearest_pass(tv - lat, pe, po, scan_start_us, period, inv_period)
+                if z > 0.0:
+                    k = k2
+                    r = r2
+                zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                    alpha, beta)
+                ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+                out_line[v, u] = np.int32(k) if ok else -1
+                out_resid[v, u] = r if ok else np.nan
+                out_depth[v, u] = zk if ok else np.nan
+    else:
+        for v in range(height):
+            for u in range(width):
+                tv = np.float64(tmap[v, u])
+                k, r = _nearest_pass(tv - latency[v, u], np.float64(phase_even[v, u]),
+                                     np.float64(phase_odd[v, u]), scan_start_us, period,
+                                     inv_period)
+                zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                    alpha, beta)
+                ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+                out_line[v, u] = np.int32(k) if ok else -1
+                out_resid[v, u] = r if ok else np.nan
+                out_depth[v, u] = zk if ok else np.nan
+
+
+@_jit
+def depth_histogram(depth, block, nbx, step, inv_bin, nbins, hist):
+    """Per-block histogram of inverse depth on every ``step``-th row and column.
+
+    Bin ``int((1/z) / inv_bin)`` (clipped to ``nbins − 1``); ``hist`` (blocks, nbins) int32
+    is overwritten.
+    """
+    height, width = depth.shape
+    hist[:, :] = 0
+    for v in range(0, height, step):
+        brow = (v // block) * nbx
+        for u in range(0, width, step):
+            z = depth[v, u]
+            if z > 0.0:
+                b = int((1.0 / z) / inv_bin)
+                if b >= nbins:
+                    b = nbins - 1
+                hist[brow + u // block, b] += 1
+
+
+@_jit
+def layer_hough(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_us, block,
+                nbx, layer_bin, inv_bin, hist, votes):
+    """Hough votes (as :func:`block_hough`) of the pixels in each block's second layer.
+
+    Only blocks with ``layer_bin[b] ≥ 0`` are visited; a pixel votes when its inverse-depth
+    bin lies within ±1 of the block's layer bin. ``hist`` / ``votes`` are overwritten.
+    """
+    height, width = tmap.shape
+    nbins = hist.shape[1]
+    inv_period = 1.0 / (2.0 * line_period_us)
+    hist[:, :] = 0.0
+    votes[:] = 0
+    for b in range(layer_bin.size):
+        target = layer_bin[b]
+        if target < 0:
+            continue
+        v0 = (b // nbx) * block
+        u0 = (b % nbx) * block
+        for v in range(v0, min(v0 + block, height)):
+            for u in range(u0, min(u0 + block, width)):
+                z = depth[v, u]
+                if not (z > 0.0):
+                    continue
+                zb = int((1.0 / z) / inv_bin)
+                if abs(zb - target) > 1:
+                    continue
+                tv = tmap[v, u]
+                f0 = (tv - scan_start_us - phase_even[v, u]) * inv_period
+                f1 = (tv - scan_start_us - phase_odd[v, u] - line_period_us) * inv_period
+                i0 = int((f0 - math.floor(f0)) * nbins)
+                i1 = int((f1 - math.floor(f1)) * nbins)
+                hist[b, min(i0, nbins - 1)] += 1.0
+                hist[b, min(i1, nbins - 1)] += 1.0
+                votes[b] += 1
+
+
+@_jit
+def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latency,
+                   layer_inverse_q, inv_bin, law_offset, law_coeffs, phase_even, phase_odd,
+                   line_start, uniform, scan_start_us, line_period_us, line_centre,
+                   line_focal, alpha, beta, ray_a, ray_b, ray_norm2, ray_dot_centre,
+                   centre_norm2):
+    """Decode again, with the layer's latency, the pixels of each block's second layer.
+
+    Updates ``line``, ``resid`` and ``depth`` in place; returns how many pixels changed
+    line. The layer latency is corrected per pixel for distance like :func:`decode_lines`.
+    """
+    height, width = tmap.shape
+    ncoef = law_coeffs.size
+    lines = line_start.size
+    inv_period = 1.0 / line_period_us
+    inv_focal = 1.0 / line_focal
+    changed = 0
+    for b in range(layer_bin.size):
+        target = layer_bin[b]
+        base = layer_latency[b]
+        if target < 0 or not (base == base):
+            continue
+        iq = layer_inverse_q[b]
+        v0 = (b // nbx) * block
+        u0 = (b % nbx) * block
+        for v in range(v0, min(v0 + block, height)):
+            for u in range(u0, min(u0 + block, width)):
+                z = depth[v, u]
+                if not (z > 0.0):
+                    continue
+                if abs(int((1.0 / z) / inv_bin) - target) > 1:
+                    continue
+                lat = base
+                if iq == iq and ncoef > 0:
+                    x = (z * z * ray_norm2[v, u] - 2.0 * z * ray_dot_centre[v, u]
+                         + centre_norm2) * iq
+                    lat = law_offset
+                    power = 1.0
+                    for i in range(ncoef):
+                        power *= x
+                        lat += law_coeffs[i] * power
+                k, r = _nearest_pass(np.float64(tmap[v, u]) - lat, phase_even[v, u],
+                                     phase_odd[v, u], scan_start_us, line_period_us,
+                                     inv_period)
+                if k < 0 or k >= lines:
+                    continue
+                if not uniform:
+                    r = r + (scan_start_us + k * line_period_us) - line_start[int(k)]
+                if abs(r) > line_period_us:
+                    continue
+                ki = int(k)
+                if ki != line[v, u]:
+                    changed += 1
+                line[v, u] = ki
+                resid[v, u] = r
+                zz = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                    alpha, beta)
+                depth[v, u] = zz if zz > 0.0 else np.nan
+    return changed
+
+
+@_jit
+def _fit_run(col, weight, n, half, s1, sk, out):
+    """Windowed least-squares line fit over a run of ``n`` rows.
+
+    A full symmetric window of unit weights needs no slope: the line's value at the centre
+    is the window mean (the linear term cancels) — most pixels, from two prefix sums. Clipped
+    windows (run ends) and windows with rejected pixels sum their moments directly.
+    """
+    s1[0] = 0.0
+    sk[0] = 0.0
+    for i in range(n):
+        s1[i + 1] = s1[i] + weight[i]
+        sk[i + 1] = sk[i] + weight[i] * col[i]
+    full = 2 * half + 1
+    inv_full = 1.0 / full
+    for i in range(n):
+        lo = i - half
+        hi = i + half + 1
+        if lo >= 0 and hi <= n and s1[hi] - s1[lo] == full:
+            out[i] = (sk[hi] - sk[lo]) * inv_full
+            continue
+        if lo < 0:
+            lo = 0
+        if hi > n:
+            hi = n
+        c = s1[hi] - s1[lo]
+        if c < 2.5:
+            out[i] = np.nan
+            continue
+        mk = (sk[hi] - sk[lo]) / c
+        mv = 0.0
+        for j in range(lo, hi):
+            mv += weight[j] * j
+        mv /= c
+        cvv = 0.0
+        cvk = 0.0
+        for j in range(lo, hi):
+            dj = j - mv
+            cvv += weight[j] * dj * dj
+            cvk += weight[j] * dj * (col[j] - mk)
+        slope = cvk / cvv if cvv > 1e-6 else 0.0
+        out[i] = mk + slope * (i - mv)
+
+
+@_jit
+def refine_columns(line, half, jump, reject, out):
+    """Sub-line estimate of every pixel from a robust local fit along its column.
+
+    ``line`` (H, W) int32 integer lines (-1 = none). Runs = consecutive rows of a column
+    whose lines differ by at most ``jump``; inside a run a windowed (``±half`` rows) linear
+    fit, then a refit without the pixels more than ``reject`` lines off. ``out`` (H, W)
+    float32: the fitted line (NaN where the run or the window is too short). Columns are
+    processed in tiles of 16 (one cache line of int32), transposed into local buffers.
+    """
+    height, width = line.shape
+    tile = 16
+    col = np.empty(height, np.float64)
+    weight = np.empty(height, np.float64)
+    fit = np.empty(height, np.float64)
+    s1 = np.empty(height + 1)
+    sk = np.empty(height + 1)
+    raws = np.empty((tile, height), np.int32)
+    outs = np.empty((tile, height), np.float32)
+    for u0 in range(0, width, tile):
+        nu = min(tile, width - u0)
+        for v in range(height):
+            for j in range(nu):
+                raws[j, v] = line[v, u0 + j]
+        for j in range(nu):
+            raw = raws[j]
+            o = outs[j]
+            v = 0
+            while v < height:
+                if raw[v] < 0:
+                    o[v] = np.nan
+                    v += 1
+                    continue
+                v0 = v
+                v += 1
+                while v < height and raw[v] >= 0 and abs(raw[v] - raw[v - 1]) <= jump:
+                    v += 1
+                n = v - v0
+                if n < 3:
+                    for i in range(v0, v):
+                        o[i] = np.nan
+                    continue
+                for i in range(n):
+                    col[i] = raw[v0 + i]
+                    weight[i] = 1.0
+                _fit_run(col, weight, n, half, s1, sk, fit)
+                changed = False
+                for i in range(n):
+                    f = fit[i]
+                    if f == f and abs(col[i] - f) > reject:
+                        weight[i] = 0.0
+                        changed = True
+                if changed:
+                    _fit_run(col, weight, n, half, s1, sk, fit)
+                for i in range(n):
+                    o[v0 + i] = fit[i]
+        for v in range(height):
+            for j in range(nu):
+                out[v, u0 + j] = outs[j, v]
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _close(a, b, jump):
+    d = a - b
+    return np.uint8((a >= 0) & (d <= jump) & (d >= -jump))
+
+
+@_jit
+def support_count(line, jump, out):
+    """Count the 8-neighbours whose integer line is within ``jump`` of the pixel's."""
+    height, width = line.shape
+    for v in range(height):
+        edge_row = v == 0 or v == height - 1
+        for u in range(width):
+            k = line[v, u]
+            if edge_row or u == 0 or u == width - 1:
+                c = 0
+                for dv in range(-1, 2):
+                    for du in range(-1, 2):
+                        vv = v + dv
+                        uu = u + du
+                        if (dv or du) and 0 <= vv < height and 0 <= uu < width:
+                            c += _close(line[vv, uu], k, jump)
+                out[v, u] = c if k >= 0 else 0
+                continue
+            c = (_close(line[v - 1, u - 1], k, jump) + _close(line[v - 1, u], k, jump)
+                 + _close(line[v - 1, u + 1], k, jump) + _close(line[v, u - 1], k, jump)
+                 + _close(line[v, u + 1], k, jump) + _close(line[v + 1, u - 1], k, jump)
+                 + _close(line[v + 1, u], k, jump) + _close(line[v + 1, u + 1], k, jump))
+            out[v, u] = c if k >= 0 else 0
+
+
+@_jit
+def finalize(line_int, fit, support, min_support, analytic, line_centre, line_focal, alpha,
+             beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
+             min_depth, max_depth, out_line, out_depth):
+    """Choose each pixel's line (fit, else integer), drop unsupported pixels, triangulate.
+
+    ``fit`` (H, W) float32 or empty (no refinement); ``support`` (H, W) uint8 from
+    :func:`support_count` or empty; ``min_support``: neighbours a pixel needs. Returns the
+    number of pixels dropped by the support filter. ``out_line`` / ``out_depth`` (H, W)
+    float32, NaN = none. (Counting the support inside this loop stops LLVM from
+    vectorising the triangulation: 3× slower than the two passes.)
+    """
+    height, width = line_int.shape
+    use_fit = fit.size > 0
+    use_support = support.size > 0 and min_support > 0
+    lines_max = plane_offset.size - 1
+    inv_focal = 1.0 / line_focal
+    dropped = 0
+    for v in range(height):
+        for u in range(width):
+            k = line_int[v, u]
+            ln = np.float64(k)
+            if use_fit:
+                f = fit[v, u]
+                if f == f:
+                    ln = f
+            keep = k >= 0
+            if use_support and keep and support[v, u] < min_support:
+                keep = False
+                dropped += 1
+            if analytic:
+                z = _depth_of_line(ln, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                   alpha, beta)
+            else:
+                z = -1.0
+                pos = ln * steps
+                if keep and pos >= 0.0 and pos <= lines_max:
+                    i0 = int(pos)
+                    if i0 >= lines_max:
+                        i0 = lines_max - 1
+                    w = pos - i0
+                    nx = plane_normal[i0, 0] * (1 - w) + plane_normal[i0 + 1, 0] * w
+                    ny = plane_normal[i0, 1] * (1 - w) + plane_normal[i0 + 1, 1] * w
+                    nz = plane_normal[i0, 2] * (1 - w) + plane_normal[i0 + 1, 2] * w
+                    d = plane_offset[i0] * (1 - w) + plane_offset[i0 + 1] * w
+                    z = d / (nx * ray_x[v, u] + ny * ray_y[v, u] + nz)
+            keep = keep and z >= min_depth and z <= max_depth
+            out_line[v, u] = ln if keep else np.nan
+            out_depth[v, u] = z if keep else np.nan
+    return dropped

@@ -1,0 +1,497 @@
+"""Per-scan latency field: how late every pixel fires after the spot crosses it [µs].
+
+Why a field: event latency grows as light drops (the rig's time map law
+``latency(I) = a + Σ c_i I^-(i+1)``), and ``I`` depends on the unknown reflectance of each
+surface, so latency cannot be computed per pixel from the calibration alone. It can be
+measured from the scan itself: per pixel the scan model predicts, for each line parity, the
+time of the beam's passage up to a whole number of line pairs (the epipolar sample fixes
+the phase within a line: ``phase_even`` / ``phase_odd``). So every pixel votes for two
+latency values modulo ``2 · line_period`` — one of them is right. Inside a block of pixels
+on one surface the right value is common to all votes, the wrong ones scatter with the
+phase (they fall at ``L ± 2 φ T``); the histogram peak per block is the latency modulo
+``2T``.
+
+Two ambiguities remain, both resolved here:
+
+- near the camera's centre column (``φ ≈ 0.5``) the two wrong clusters merge at ``L + T``
+  and tie with ``L``: such blocks are *ambiguous* and take, of the two, the value nearer to
+  the median of the unambiguous blocks around them;
+- the multiple of ``2T``: the latency law gives a floor, the latency of the brightest
+  possible surface (``reflectance_max`` × 99 % panel, facing the projector) at the block's
+  distance from the projector; the field takes the smallest value at or above
+  ``floor − tolerance``. This holds while a surface is less than ``2T`` (≈ 36 µs) later than
+  that floor — true for the lab scenes; very dark or far surfaces (a canopy's soil at 3 m)
+  break it (README, "not done").
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .backend import numba_kernels, resolve_backend
+
+HOUGH_BINS = 72
+SMOOTHING = np.array([0.25, 0.6, 1.0, 0.6, 0.25])
+
+
+@dataclass(frozen=True)
+class LatencyPrior:
+    """Floor of the latency law used to pick the multiple of two line periods.
+
+    ``offset_us``, ``coeffs``: the calibration's time-map law; ``reflectance_max``: the
+    brightest surface expected, relative to the 99 % panel; ``tolerance_us``: how far below
+    the floor a measured latency may lie (jitter, readout).
+    """
+
+    offset_us: float
+    coeffs: tuple
+    reflectance_max: float = 1.0
+    tolerance_us: float = 4.0
+
+    @classmethod
+    def from_calibration(cls, calib, reflectance_max=1.0, tolerance_us=4.0):
+        tm = calib.scan.time_map
+        return cls(float(tm.latency_offset_us), tuple(float(c) for c in tm.latency_coeffs),
+                   float(reflectance_max), float(tolerance_us))
+
+    def floor_us(self, distance2_m2):
+        """Latency [µs] of the brightest surface at squared projector distance(s) [m²]."""
+        return self.law_us(np.asarray(distance2_m2, np.float64) / self.reflectance_max)
+
+    def law_us(self, inverse_current):
+        """Evaluate the time-map law [µs] at ``1 / I`` (array): ``a + Σ c_i (1/I)^(i+1)``."""
+        x = np.asarray(inverse_current, np.float64)
+        out = np.full(x.shape, self.offset_us)
+        power = np.ones_like(x)
+        for c in self.coeffs:
+            power = power * x
+            out = out + c * power
+        return out
+
+    @property
+    def has_law(self):
+        """Tell whether the law depends on light (some coefficient is > 0)."""
+        return any(c > 0 for c in self.coeffs)
+
+    def inverse_current(self, latency_us):
+        """``1 / I`` at which the law gives ``latency_us`` (array; 0 at or below the offset).
+
+        Bisection on the monotone law (coefficients ≥ 0).
+        """
+        target = np.asarray(latency_us, np.float64)
+        positive = [c for c in self.coeffs if c != 0]
+        if len(self.coeffs) == 1 and positive:
+            return np.maximum((target - self.offset_us) / self.coeffs[0], 0.0)
+        hi = np.ones_like(target)
+        for _ in range(60):
+            short = self.law_us(hi) < target
+            if not short.any():
+                break
+            hi = np.where(short, hi * 2.0, hi)
+        lo = np.zeros_like(target)
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            below = self.law_us(mid) < target
+            lo = np.where(below, mid, lo)
+            hi = np.where(below, hi, mid)
+        return np.where(target > self.offset_us, 0.5 * (lo + hi), 0.0)
+
+
+@dataclass
+class LatencyField:
+    """Latency estimate of one scan.
+
+    ``pixel_us`` (H, W) float32 [µs]; ``block_us`` (nby, nbx) float64 [µs] (NaN = a block
+    without votes, filled from its neighbours in ``pixel_us``); ``ambiguous`` (nby, nbx)
+    bool; ``votes`` (nby, nbx) pixels per block; ``inverse_reflectance`` (H, W) float32
+    [1/m²] ``1/q`` with ``q = I · d²`` the effective reflectance of each block's surface,
+    for the per-pixel distance correction (None without a light-dependent law).
+    """
+
+    pixel_us: np.ndarray
+    block_us: np.ndarray
+    ambiguous: np.ndarray
+    votes: np.ndarray
+    block: int
+    inverse_reflectance: np.ndarray = None
+
+
+def _block_grid(shape, block):
+    height, width = shape
+    return -(-height // block), -(-width // block)
+
+
+def block_hough(tmap, geometry, block, nbins=HOUGH_BINS, row_step=1, backend=None):
+    """Vote histograms ``(nby·nbx, nbins)`` and block time sums / counts of a time map.
+
+    Every ``row_step``-th column votes (2 halves the cost; all rows vote, because
+    consecutive rows see lines of both parities, which the alias test needs).
+    """
+    nby, nbx = _block_grid(tmap.shape, block)
+    hist = np.zeros((nby * nbx, nbins), np.float32)
+    tsum = np.zeros(nby * nbx, np.float64)
+    tcount = np.zeros(nby * nbx, np.int32)
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().block_hough(tmap, geometry.phase_even_us, geometry.phase_odd_us,
+                                    geometry.scan_start_us, geometry.line_period_us, block,
+                                    nbx, int(row_step), hist, tsum, tcount)
+        return hist, tsum, tcount
+    sub = np.zeros(tmap.shape, bool)
+    sub[:, ::row_step] = True
+    v, u = np.nonzero(np.isfinite(tmap) & sub)
+    t = tmap[v, u].astype(np.float64)
+    b = (v // block) * nbx + u // block
+    period = 2.0 * geometry.line_period_us
+    a0 = np.mod(t - geometry.scan_start_us - geometry.phase_even_us[v, u], period)
+    a1 = np.mod(t - geometry.scan_start_us - geometry.phase_odd_us[v, u]
+                - geometry.line_period_us, period)
+    scale = nbins / period
+    for a in (a0, a1):
+        i = np.minimum((a * scale).astype(np.int64), nbins - 1)
+        hist += np.bincount(b * nbins + i, minlength=hist.size).reshape(hist.shape)
+    tsum[:] = np.bincount(b, weights=t, minlength=tsum.size)
+    tcount[:] = np.bincount(b, minlength=tcount.size)
+    return hist, tsum, tcount
+
+
+def _smooth_circular(hist):
+    n = hist.shape[1]
+    padded = np.concatenate([hist[:, -2:], hist, hist[:, :2]], axis=1)
+    out = SMOOTHING[2] * hist
+    for offset, w in ((1, SMOOTHING[1]), (2, SMOOTHING[0])):
+        out += w * (padded[:, 2 - offset:2 - offset + n] + padded[:, 2 + offset:2 + offset + n])
+    return out
+
+
+def _refined_peak(hs, peak):
+    """Sub-bin position of ``peak`` (per row) by a parabola through its neighbours."""
+    nbins = hs.shape[1]
+    rows = np.arange(hs.shape[0])
+    y0 = hs[rows, (peak - 1) % nbins]
+    y1 = hs[rows, peak]
+    y2 = hs[rows, (peak + 1) % nbins]
+    den = y0 - 2 * y1 + y2
+    with np.errstate(divide='ignore', invalid='ignore'):
+        delta = np.where(den < 0, 0.5 * (y0 - y2) / den, 0.0)
+    return peak + np.clip(delta, -0.5, 0.5) + 0.5
+
+
+class BlockModel:
+    """Block-centre rays, phases and the decode used by the latency floor rule."""
+
+    def __init__(self, geometry, projector_centre_m, block):
+        self.geometry = geometry
+        self.block = block
+        nby, nbx = _block_grid(geometry.shape, block)
+        vc = np.minimum(np.arange(nby) * block + block // 2, geometry.height - 1)
+        uc = np.minimum(np.arange(nbx) * block + block // 2, geometry.width - 1)
+        self.shape = (nby, nbx)
+        grid_v, grid_u = np.meshgrid(vc, uc, indexing='ij')
+        self.ray = np.stack([geometry.ray_x[grid_v, grid_u], geometry.ray_y[grid_v, grid_u],
+                             np.ones((nby, nbx), np.float32)], axis=-1).astype(np.float64)
+        self.phase = np.stack([geometry.phase_even_us[grid_v, grid_u],
+                               geometry.phase_odd_us[grid_v, grid_u]]).astype(np.float64)
+        self.ray_a = geometry.ray_a[grid_v, grid_u].astype(np.float64)
+        self.ray_b = geometry.ray_b[grid_v, grid_u].astype(np.float64)
+        self.centre = np.asarray(projector_centre_m, np.float64)
+
+    def distance2(self, block_time_us, latency_us):
+        """Squared projector distance [m²] of the point a block's mean time decodes to."""
+        g = self.geometry
+        tc = block_time_us - latency_us
+        inv = 1.0 / g.line_period_us
+        ke = 2.0 * np.floor((tc - self.phase[0] - g.scan_start_us) * inv * 0.5 + 0.5)
+        ko = 2.0 * np.floor(((tc - self.phase[1] - g.scan_start_us) * inv - 1.0) * 0.5
+                            + 0.5) + 1.0
+        re = np.abs(tc - (g.scan_start_us + ke * g.line_period_us + self.phase[0]))
+        ro = np.abs(tc - (g.scan_start_us + ko * g.line_period_us + self.phase[1]))
+        k = np.clip(np.where(re <= ro, ke, ko), 0, g.lines - 1)
+        b = (k - g.line_centre) / g.line_focal
+        with np.errstate(divide='ignore', invalid='ignore'):
+            z = (g.coef_alpha + g.coef_beta * b) / (self.ray_a + self.ray_b * b)
+        z = np.where(np.isfinite(z) & (z > 0), z, 1.0)
+        return self.distance2_at_depth(np.clip(z, 0.05, 50.0))
+
+    def distance2_at_depth(self, depth_m):
+        """Squared projector distance [m²] of block-centre points at ``depth_m`` (nby, nbx)."""
+        p = self.ray * np.asarray(depth_m, np.float64)[..., None] - self.centre
+        return np.sum(p * p, axis=-1)
+
+
+def unwrap_to_floor(value_mod, distance2_of, prior, period):
+    """Smallest ``value_mod + m · period`` (m ≥ 0) at or above the block's latency floor.
+
+    ``distance2_of(latency)``: squared projector distance [m²] per block for a latency.
+    """
+    latency = np.array(value_mod, np.float64)
+    for _ in range(2):       # the floor depends (weakly) on the depth the latency decodes
+        floor = prior.floor_us(distance2_of(latency))
+        m = np.maximum(np.ceil((floor - prior.tolerance_us - value_mod) / period), 0.0)
+        latency = value_mod + m * period
+    return latency
+
+
+def _neighbour_median(values, valid, radius, where=None):
+    """Median of ``values`` over the valid cells in a (2r+1)² window (NaN if none).
+
+    Computed only at the cells of ``where`` (all when None); NaN elsewhere.
+    """
+    nby, nbx = values.shape
+    padded = np.full((nby + 2 * radius, nbx + 2 * radius), np.nan)
+    padded[radius:radius + nby, radius:radius + nbx] = np.where(valid, values, np.nan)
+    out = np.full(values.shape, np.nan)
+    iy, ix = np.nonzero(np.ones(values.shape, bool) if where is None else where)
+    if not iy.size:
+        return out
+    d = np.arange(2 * radius + 1)
+    gy = iy[:, None, None] + d[None, :, None]
+    gx = ix[:, None, None] + d[None, None, :]
+    window = np.sort(padded[gy, gx].reshape(iy.size, -1), axis=1)   # NaN sort last
+    count = np.count_nonzero(np.isfinite(window), axis=1)
+    rows = np.arange(iy.size)
+    lo = window[rows, np.maximum((count - 1) // 2, 0)]
+    hi = window[rows, np.maximum(count // 2, 0)]
+    out[iy, ix] = np.where(count > 0, 0.5 * (lo + hi), np.nan)
+    return out
+
+
+def _fill_missing(values):
+    """Replace NaN cells by the mean of valid neighbours, growing outwards."""
+    out = values.copy()
+    missing = ~np.isfinite(out)
+    if missing.all():
+        return np.zeros_like(out)
+    for _ in range(max(out.shape)):
+        if not missing.any():
+            break
+        padded = np.pad(np.where(missing, 0.0, out), 1)
+        weight = np.pad((~missing).astype(np.float64), 1)
+        acc = np.zeros_like(out)
+        cnt = np.zeros_like(out)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                acc += padded[dy:dy + out.shape[0], dx:dx + out.shape[1]]
+                cnt += weight[dy:dy + out.shape[0], dx:dx + out.shape[1]]
+        grow = missing & (cnt > 0)
+        out[grow] = acc[grow] / cnt[grow]
+        missing = missing & ~grow
+    return out
+
+
+def upsample_blocks(block_values, shape, block):
+    """Bilinear upsampling of a block grid (block centres at ``b·block + block/2``)."""
+    import cv2
+    nby, nbx = block_values.shape
+    full = cv2.resize(block_values.astype(np.float32), (nbx * block, nby * block),
+                      interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(full[:shape[0], :shape[1]])
+
+
+def _peaks(hist, period, alias_ratio, backend=None):
+    """Return the main peak, its alias (``+T``) and whether they tie, per block [µs]."""
+    if resolve_backend(backend) == 'numba':
+        n = hist.shape[0]
+        c1, c2, tie = np.empty(n), np.empty(n), np.empty(n, np.bool_)
+        numba_kernels().block_peaks(np.ascontiguousarray(hist, np.float32), float(period),
+                                    float(alias_ratio), c1, c2, tie)
+        return c1, c2, tie
+    nbins = hist.shape[1]
+    hs = _smooth_circular(hist.astype(np.float64))
+    rows = np.arange(hs.shape[0])
+    peak = np.argmax(hs, axis=1)
+    h1 = hs[rows, peak]
+    alias_bins = (peak[:, None] + nbins // 2 + np.arange(-2, 3)[None, :]) % nbins
+    ha = hs[rows[:, None], alias_bins]
+    j = np.argmax(ha, axis=1)
+    apeak = alias_bins[rows, j]
+    c1 = _refined_peak(hs, peak) / nbins * period
+    c2 = _refined_peak(hs, apeak) / nbins * period
+    return c1, c2, ha[rows, j] > alias_ratio * h1
+
+
+def resolve_blocks(hist, votes, distance2_of, model, prior, period, min_votes=8,
+                   alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0, backend=None):
+    """Block latencies [µs] (nby, nbx) from vote histograms (NaN = too few votes).
+
+    ``distance2_of(latency)`` → squared projector distance of each block's surface for a
+    trial latency (the floor rule); ``neighbour_radius`` > 0 lets ambiguous blocks follow
+    their unambiguous neighbours (0: floor rule only). Returns ``(latency, ambiguous)``.
+    """
+    nby, nbx = model.shape
+    c1, c2, tie = _peaks(hist, period, alias_ratio, backend)
+    c1 = np.mod(c1.reshape(nby, nbx) + time_offset_us, period)
+    c2 = np.mod(c2.reshape(nby, nbx) + time_offset_us, period)
+    valid = votes >= min_votes
+    ambiguous = valid & tie.reshape(nby, nbx)
+    l1 = unwrap_to_floor(c1, distance2_of, prior, period)
+    latency = np.where(valid, l1, np.nan)
+    if ambiguous.any():
+        l2 = unwrap_to_floor(c2, distance2_of, prior, period)
+        floor_choice = np.minimum(l1, l2)
+        choice = floor_choice
+        if neighbour_radius > 0:
+            # follow the unambiguous neighbours only when they are decisive (< T/4 away)
+            ref = _neighbour_median(latency, valid & ~ambiguous, neighbour_radius, ambiguous)
+            cands = np.stack([l1, l2, l1 + period, l2 + period])
+            dist = np.abs(cands - ref[None])
+            best = np.argmin(dist, axis=0)
+            pick = np.take_along_axis(cands, best[None], axis=0)[0]
+            decisive = np.isfinite(ref) & (np.min(dist, axis=0) < 0.125 * period)
+            choice = np.where(decisive, pick, floor_choice)
+        latency = np.where(ambiguous, choice, latency)
+    return latency, ambiguous
+
+
+INVERSE_DEPTH_BIN = 0.05
+"""Width [1/m] of the inverse-depth bins of the layer split (5 % of depth at 1 m)."""
+INVERSE_DEPTH_BINS = 100
+LAYER_STEP = 2
+
+
+def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
+    """Per-block histogram (blocks, bins) of inverse depth on every ``step``-th pixel."""
+    hist = np.zeros((nby * nbx, INVERSE_DEPTH_BINS), np.int32)
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().depth_histogram(depth, block, nbx, step, INVERSE_DEPTH_BIN,
+                                        INVERSE_DEPTH_BINS, hist)
+        return hist
+    sub = np.zeros(depth.shape, bool)
+    sub[::step, ::step] = True
+    v, u = np.nonzero(sub & np.isfinite(depth) & (depth > 0))
+    b = np.minimum((1.0 / depth[v, u] / INVERSE_DEPTH_BIN).astype(np.int64),
+                   INVERSE_DEPTH_BINS - 1)
+    blk = (v // block) * nbx + u // block
+    hist += np.bincount(blk * INVERSE_DEPTH_BINS + b,
+                        minlength=hist.size).reshape(hist.shape).astype(np.int32)
+    return hist
+
+
+def second_layer(depth_hist, min_votes):
+    """Per block the inverse-depth bin of a second surface (-1 = none).
+
+    The dominant bin ±2 is masked; the largest remaining bin (its ±1 neighbours summed)
+    with at least ``min_votes`` pixels is the second layer.
+    """
+    h = depth_hist.astype(np.float64)
+    smooth = h.copy()
+    smooth[:, 1:] += h[:, :-1]
+    smooth[:, :-1] += h[:, 1:]
+    dom = np.argmax(smooth, axis=1)
+    n = h.shape[1]
+    idx = np.arange(n)[None, :]
+    masked = np.where(np.abs(idx - dom[:, None]) <= 2, -1.0, smooth)
+    second = np.argmax(masked, axis=1)
+    ok = masked[np.arange(h.shape[0]), second] >= min_votes
+    return np.where(ok, second, -1).astype(np.int32)
+
+
+def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
+                           alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0,
+                           row_step=1, per_pixel=True, backend=None):
+    """Estimate the :class:`LatencyField` of one scan's time map (see the module docstring).
+
+    ``model``: :class:`BlockModel` of the geometry; ``prior``: :class:`LatencyPrior`;
+    ``time_offset_us``: added to every latency candidate before the floor rule (used by
+    the trigger-less origin search); ``per_pixel``: also return the effective reflectance
+    field for the per-pixel distance correction.
+    """
+    hist, tsum, tcount = block_hough(tmap, geometry, block, row_step=row_step,
+                                     backend=backend)
+    nby, nbx = model.shape
+    period = 2.0 * geometry.line_period_us
+    votes = tcount.reshape(nby, nbx)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        tmean = np.where(votes > 0, tsum.reshape(nby, nbx) / np.maximum(votes, 1), 0.0)
+    latency, ambiguous = resolve_blocks(
+        hist, votes, lambda lat: model.distance2(tmean, lat), model, prior, period,
+        min_votes=max(1, min_votes // row_step), alias_ratio=alias_ratio,
+        neighbour_radius=neighbour_radius, time_offset_us=time_offset_us, backend=backend)
+    filled = _fill_missing(latency)
+    field = upsample_blocks(filled, geometry.shape, block)
+    inverse_reflectance = None
+    if per_pixel and prior.has_law:
+        # 1/q = (1/I) / d²: linear in the latency excess, so it interpolates like the field
+        d2 = model.distance2(tmean, filled)
+        w = prior.inverse_current(filled) / np.maximum(d2, 1e-6)
+        w = np.where(np.isfinite(latency), w, np.nan)
+        inverse_reflectance = upsample_blocks(_fill_missing(w), geometry.shape, block)
+    return LatencyField(field, latency, ambiguous, votes, block, inverse_reflectance)
+
+
+@dataclass
+class LayerField:
+    """Latency of a second surface per block (the thin object in front of a wall).
+
+    ``bin`` (blocks,) int32 log-depth bin of the layer (-1 = none), ``latency_us`` /
+    ``inverse_reflectance`` (blocks,) float64 (NaN = none).
+    """
+
+    bin: np.ndarray
+    latency_us: np.ndarray
+    inverse_reflectance: np.ndarray
+
+    @property
+    def count(self):
+        return int(np.count_nonzero(np.isfinite(self.latency_us)))
+
+
+def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=6,
+                   backend=None):
+    """Latency of each block's second depth layer (:class:`LayerField`).
+
+    ``depth`` (H, W) float32 [m]: the first decode's depth (±1 line). Pixels whose
+    inverse-depth bin lies within ±1 of the block's second layer vote in a second Hough;
+    that layer's latency is resolved with the floor rule (and its layer neighbours).
+    """
+    nby, nbx = model.shape
+    dh = depth_histogram(depth, block, nbx, nby, backend=backend)
+    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)))
+    nblocks = nby * nbx
+    nan = np.full(nblocks, np.nan)
+    if not (layer_bin >= 0).any():
+        return LayerField(layer_bin, nan, nan.copy())
+    hist, votes = layer_hough(tmap, depth, geometry, block, nbx, layer_bin, backend)
+    period = 2.0 * geometry.line_period_us
+    z = 1.0 / ((np.maximum(layer_bin, 0) + 0.5) * INVERSE_DEPTH_BIN)
+    d2 = model.distance2_at_depth(z.reshape(nby, nbx))
+    votes = votes.reshape(nby, nbx)
+    latency, _ = resolve_blocks(hist, votes, lambda lat: d2, model, prior, period,
+                                min_votes=min_votes, alias_ratio=0.7, neighbour_radius=2,
+                                backend=backend)
+    latency = np.where((layer_bin.reshape(nby, nbx) >= 0), latency, np.nan).ravel()
+    inv = np.full(nblocks, np.nan)
+    if prior.has_law:
+        with np.errstate(invalid='ignore'):
+            inv = prior.inverse_current(np.nan_to_num(latency)) / np.maximum(d2.ravel(), 1e-6)
+        inv = np.where(np.isfinite(latency), inv, np.nan)
+    return LayerField(layer_bin, latency, inv)
+
+
+def layer_hough(tmap, depth, geometry, block, nbx, layer_bin, backend=None):
+    """Vote histograms of the pixels in each block's second layer: ``(hist, votes)``."""
+    nbins = HOUGH_BINS
+    nblocks = layer_bin.size
+    hist = np.zeros((nblocks, nbins), np.float32)
+    votes = np.zeros(nblocks, np.int32)
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().layer_hough(tmap, depth, geometry.phase_even_us,
+                                    geometry.phase_odd_us, geometry.scan_start_us,
+                                    geometry.line_period_us, block, nbx, layer_bin,
+                                    INVERSE_DEPTH_BIN, hist, votes)
+        return hist, votes
+    v, u = np.nonzero(np.isfinite(tmap) & np.isfinite(depth) & (depth > 0))
+    b = (v // block) * nbx + u // block
+    zb = (1.0 / depth[v, u] / INVERSE_DEPTH_BIN).astype(np.int64)
+    target = layer_bin[b]
+    keep = (target >= 0) & (np.abs(zb - target) <= 1)
+    v, u, b = v[keep], u[keep], b[keep]
+    t = tmap[v, u].astype(np.float64)
+    period = 2.0 * geometry.line_period_us
+    a0 = np.mod(t - geometry.scan_start_us - geometry.phase_even_us[v, u], period)
+    a1 = np.mod(t - geometry.scan_start_us - geometry.phase_odd_us[v, u]
+                - geometry.line_period_us, period)
+    for a in (a0, a1):
+        i = np.minimum((a * nbins / period).astype(np.int64), nbins - 1)
+        hist += np.bincount(b * nbins + i, minlength=hist.size).reshape(hist.shape)
+    votes[:] = np.bincount(b, minlength=nblocks)
+    return hist, votes

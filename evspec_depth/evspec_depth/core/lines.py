@@ -1,0 +1,238 @@
+"""Projector line of every pixel from its latency-corrected scan time, and its refinement.
+
+- :func:`decode_lines`: the integer line — for each parity the pass ``k`` with
+  ``start(k) + phase_parity(u, v) = t − L(u, v)``; the nearer of the two wins. Only the
+  integer is precise: the fraction of ``line_index_from_time`` encodes the position along
+  the line, not across it (DESIGN §4).
+- :func:`refine_lines`: the sub-line position. A camera pixel spans ≈ 1.1 projector lines
+  along a column, so along a column the integer lines are the rounding of a smooth ramp at
+  a slope that is not a whole number: the rounding errors dither and a local least-squares
+  line through ±``half_window`` rows of the same surface (a *run*: neighbours within
+  ``jump`` lines) recovers the fractional line to a few hundredths of a line. A second fit
+  without the pixels more than ``reject`` lines off corrects isolated off-by-one decodes
+  (close passes at the ends of a bidirectional line).
+- :func:`support_count`: 8-neighbours on the same surface, the outlier filter's input (a
+  background-activity event decodes to a random line and has none).
+"""
+
+import numpy as np
+
+from .backend import numba_kernels, resolve_backend
+
+
+def _nearest_pass_numpy(tc, phase_even, phase_odd, g):
+    """(line float, residual) of the nearest pass, uniform line starts (as the kernel)."""
+    inv = 1.0 / g.line_period_us
+    ke = 2.0 * np.floor((tc - phase_even - g.scan_start_us) * inv * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - phase_odd - g.scan_start_us) * inv - 1.0) * 0.5 + 0.5) + 1.0
+    re = tc - (g.scan_start_us + ke * g.line_period_us + phase_even)
+    ro = tc - (g.scan_start_us + ko * g.line_period_us + phase_odd)
+    even = np.abs(re) <= np.abs(ro)
+    return np.where(even, ke, ko), np.where(even, re, ro)
+
+
+def _line_depth_numpy(line, g, sel=(slice(None),)):
+    b = (np.asarray(line, np.float64) - g.line_centre) / g.line_focal
+    with np.errstate(divide='ignore', invalid='ignore'):
+        z = (g.coef_alpha + g.coef_beta * b) / (g.ray_a[sel] + g.ray_b[sel] * b)
+    return np.where(np.isfinite(z) & (z > 0), z, np.nan)
+
+
+def _uniform_starts(g):
+    nominal = g.scan_start_us + np.arange(g.lines) * g.line_period_us
+    return bool(np.allclose(g.line_start_us, nominal, atol=1e-6))
+
+
+def _finish_decode(tv, k, r, g, sel=(slice(None),)):
+    """Apply the line-start table, validity; → (line int64 (-1), residual, depth)."""
+    inside = (k >= 0) & (k < g.lines)
+    if not _uniform_starts(g):
+        ki = np.clip(k, 0, g.lines - 1).astype(np.int64)
+        r = r + (g.scan_start_us + k * g.line_period_us) - g.line_start_us[ki]
+    ok = np.isfinite(tv) & inside & (np.abs(r) <= g.line_period_us)
+    line = np.where(ok, k, -1).astype(np.int64)
+    return line, np.where(ok, r, np.nan), np.where(ok, _line_depth_numpy(k, g, sel), np.nan)
+
+
+def _law_latency(prior, d2, inverse_q, fallback):
+    x = d2 * inverse_q
+    lat = np.full(np.shape(x), prior.offset_us)
+    power = np.ones_like(lat)
+    for c in prior.coeffs:
+        power = power * x
+        lat = lat + c * power
+    return np.where(np.isfinite(lat), lat, fallback)
+
+
+def decode_lines(tmap, latency_us, geometry, inverse_reflectance=None, prior=None,
+                 backend=None):
+    """Return ``(line int32, residual float32 [µs], depth float32 [m])``, all (H, W).
+
+    -1 / NaN = none; ``depth`` is that of the integer line (input of the layer split).
+    ``latency_us`` (H, W): the block latency field. With ``inverse_reflectance`` (H, W)
+    [1/m²] and the :class:`~.latency_field.LatencyPrior` ``prior`` each pixel's latency is
+    the time-map law at its own distance: a first decode with the block latency gives the
+    pixel's squared distance ``d²`` to the projector, then ``I = 1 / (d² · inverse_q)``.
+    """
+    height, width = tmap.shape
+    out_line = np.empty((height, width), np.int32)
+    out_resid = np.empty((height, width), np.float32)
+    out_depth = np.empty((height, width), np.float32)
+    g = geometry
+    correct = inverse_reflectance is not None and prior is not None
+    simple_law = not correct or len(prior.coeffs) <= 1
+    if resolve_backend(backend) == 'numba' and simple_law and _uniform_starts(g):
+        empty = np.zeros((0, 0), np.float32)
+        numba_kernels().decode_lines(
+            tmap, latency_us, inverse_reflectance if correct else empty,
+            float(prior.offset_us) if correct else 0.0,
+            float(prior.coeffs[0]) if correct and prior.coeffs else 0.0,
+            g.phase_even_us, g.phase_odd_us, g.scan_start_us, g.line_period_us,
+            int(g.lines), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
+            g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, out_line, out_resid,
+            out_depth)
+        return out_line, out_resid, out_depth
+    tv = tmap.astype(np.float64)
+    pe = g.phase_even_us.astype(np.float64)
+    po = g.phase_odd_us.astype(np.float64)
+    with np.errstate(invalid='ignore'):
+        k, r = _nearest_pass_numpy(tv - latency_us, pe, po, g)
+        if correct:
+            z = _line_depth_numpy(k, g)
+            d2 = z * z * g.ray_norm2 - 2.0 * z * g.ray_dot_centre + g.centre_norm2
+            lat = _law_latency(prior, d2, inverse_reflectance, latency_us)
+            k2, r2 = _nearest_pass_numpy(tv - lat, pe, po, g)
+            use = np.isfinite(z)
+            k, r = np.where(use, k2, k), np.where(use, r2, r)
+        line, resid, depth = _finish_decode(tv, k, r, g)
+    out_line[:] = line
+    out_resid[:] = resid
+    out_depth[:] = depth
+    return out_line, out_resid, out_depth
+
+
+def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, backend=None):
+    """Decode again the pixels of each block's second depth layer with that layer's latency.
+
+    ``layer``: :class:`~.latency_field.LayerField`. Updates ``line``, ``resid`` and
+    ``depth`` in place; returns how many pixels changed line.
+    """
+    from .latency_field import INVERSE_DEPTH_BIN
+    g = geometry
+    nbx = -(-g.width // block)
+    coeffs = np.asarray(prior.coeffs, np.float64)
+    if resolve_backend(backend) == 'numba':
+        return int(numba_kernels().redecode_layer(
+            tmap, depth, line, resid, int(block), int(nbx), layer.bin, layer.latency_us,
+            layer.inverse_reflectance, INVERSE_DEPTH_BIN, float(prior.offset_us), coeffs,
+            g.phase_even_us, g.phase_odd_us, g.line_start_us, _uniform_starts(g),
+            g.scan_start_us, g.line_period_us, g.line_centre, g.line_focal, g.coef_alpha,
+            g.coef_beta, g.ray_a, g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2))
+    v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
+    b = (v // block) * nbx + u // block
+    target = layer.bin[b]
+    lat = layer.latency_us[b]
+    zb = (1.0 / depth[v, u] / INVERSE_DEPTH_BIN).astype(np.int64)
+    keep = (target >= 0) & np.isfinite(lat) & (np.abs(zb - target) <= 1)
+    v, u, b, lat = v[keep], u[keep], b[keep], lat[keep]
+    sel = (v, u)
+    z = depth[sel].astype(np.float64)
+    iq = layer.inverse_reflectance[b]
+    if coeffs.size:
+        d2 = z * z * g.ray_norm2[sel] - 2.0 * z * g.ray_dot_centre[sel] + g.centre_norm2
+        lat = np.where(np.isfinite(iq), _law_latency(prior, d2, np.nan_to_num(iq), lat), lat)
+    tv = tmap[sel].astype(np.float64)
+    k, r = _nearest_pass_numpy(tv - lat, g.phase_even_us[sel].astype(np.float64),
+                               g.phase_odd_us[sel].astype(np.float64), g)
+    new_line, new_resid, new_depth = _finish_decode(tv, k, r, g, sel)
+    ok = new_line >= 0
+    v, u = v[ok], u[ok]
+    changed = int(np.count_nonzero(line[v, u] != new_line[ok]))
+    line[v, u] = new_line[ok]
+    resid[v, u] = new_resid[ok]
+    depth[v, u] = new_depth[ok]
+    return changed
+
+
+def _column_fit_numpy(line, weight, run_start, run_end, half):
+    height, width = line.shape
+    v = np.arange(height, dtype=np.float64)[:, None] * np.ones((1, width))
+    k = np.where(line >= 0, line, 0).astype(np.float64)
+    sums = {}
+    for name, values in (('1', weight), ('v', weight * v), ('vv', weight * v * v),
+                         ('k', weight * k), ('vk', weight * v * k)):
+        c = np.zeros((height + 1, width))
+        np.cumsum(values, axis=0, out=c[1:])
+        sums[name] = c
+    rows = np.arange(height)[:, None]
+    lo = np.maximum(rows - half, run_start)
+    hi = np.minimum(rows + half, run_end) + 1
+    cols = np.broadcast_to(np.arange(width)[None, :], (height, width))
+    g = {n: s[hi, cols] - s[lo, cols] for n, s in sums.items()}
+    c = g['1']
+    with np.errstate(divide='ignore', invalid='ignore'):
+        mv = g['v'] / c
+        mk = g['k'] / c
+        cvv = g['vv'] - c * mv * mv
+        cvk = g['vk'] - c * mv * mk
+        slope = np.where(cvv > 1e-6, cvk / cvv, 0.0)
+        fit = mk + slope * (v - mv)
+    return np.where(c >= 2.5, fit, np.nan)
+
+
+def refine_lines(line, half_window=5, jump=3, reject=0.75, backend=None):
+    """Return the fractional line (H, W) float32 of the robust column fits.
+
+    ``line``: (H, W) int32 integer lines (-1 = none). NaN where a pixel's run along its
+    column is shorter than 3 rows (the caller keeps the integer line there).
+    """
+    height, width = line.shape
+    out = np.empty((height, width), np.float32)
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().refine_columns(np.ascontiguousarray(line), int(half_window), int(jump),
+                                       float(reject), out)
+        return out
+    valid = line >= 0
+    brk = np.ones(line.shape, bool)
+    brk[1:] = ~(valid[1:] & valid[:-1] & (np.abs(np.diff(line, axis=0)) <= jump))
+    rows = np.arange(height)[:, None] * np.ones((1, width), np.int64)
+    run_start = np.maximum.accumulate(np.where(brk, rows, 0), axis=0)
+    ends = np.zeros(line.shape, bool)
+    ends[:-1] = brk[1:]
+    ends[-1] = True
+    run_end = np.minimum.accumulate(np.where(ends, rows, height)[::-1], axis=0)[::-1]
+    run_len = run_end - run_start + 1
+    weight = valid.astype(np.float64)
+    fit = _column_fit_numpy(line, weight, run_start, run_end, int(half_window))
+    off = valid & np.isfinite(fit) & (np.abs(line - fit) > reject)
+    # a run refits only if one of its pixels was rejected (the kernel's rule)
+    if off.any():
+        run_id = np.cumsum(brk.T.ravel()).reshape(width, height).T
+        flagged = np.zeros(run_id.max() + 1, bool)
+        flagged[run_id[off]] = True
+        weight2 = np.where(off, 0.0, weight)
+        fit2 = _column_fit_numpy(line, weight2, run_start, run_end, int(half_window))
+        fit = np.where(flagged[run_id], fit2, fit)
+    fit = np.where(valid & (run_len >= 3), fit, np.nan)
+    out[:] = fit
+    return out
+
+
+def support_count(line, jump=3, backend=None):
+    """Return (H, W) uint8: 8-neighbours whose integer line is within ``jump`` lines."""
+    out = np.empty(line.shape, np.uint8)
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().support_count(np.ascontiguousarray(line), int(jump), out)
+        return out
+    valid = line >= 0
+    padded = np.pad(line, 1, constant_values=-1)
+    count = np.zeros(line.shape, np.int32)
+    height, width = line.shape
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv == 0 and du == 0:
+                continue
+            nb = padded[1 + dv:1 + dv + height, 1 + du:1 + du + width]
+            count += (nb >= 0) & (np.abs(nb - line) <= jump)
+    out[:] = np.where(valid, count, 0)
+    return out

@@ -1,0 +1,279 @@
+"""Depth of one projector scan from its decoded events (pure numpy / numba, no ROS).
+
+:class:`DepthEstimator` chains the stages, each in its own module:
+
+1. :mod:`.time_map` — one time per pixel from its ON events (``time_statistic``);
+2. :mod:`.latency_field` — the per-scan latency field (time-map law floor + votes);
+3. :mod:`.lines` — integer projector line per pixel, then (``refine``) its sub-line
+   position from a robust local fit along the column, and (``outlier_filter``) rejection of
+   pixels no 8-neighbour agrees with;
+4. :mod:`.geometry` — camera ray ∩ light plane of the fractional line → depth Z [m] in the
+   camera optical frame (not rectified); NaN outside ``[min_depth_m, max_depth_m]``.
+
+Every stage has a numba kernel and a numpy path with the same algorithm
+(``backend``). :meth:`DepthEstimator.depth_from_events` returns a :class:`DepthResult`
+with the depth image, the intermediate maps and per-stage timings.
+"""
+
+import time
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from evspec_driver.core import calibration as cal
+
+from . import geometry as geo
+from . import latency_field as lf
+from . import lines as ln
+from .backend import numba_kernels, resolve_backend
+from .time_map import TIME_STATISTICS, build_time_map
+
+
+class DepthConfigError(ValueError):
+    """A depth configuration value outside its documented range (names the field)."""
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Parameters of the per-scan depth pipeline (units in the names).
+
+    ``time_statistic``: ``first``/``last``/``mean``/``robust_mean`` (:mod:`.time_map`);
+    ``cluster_us``: window of the robust mean; ``scan_window_us``: events at
+    ``origin ≤ t < origin + window`` belong to a scan (None = the frame period);
+    ``latency_block_px``: block size of the latency field (every ``latency_step``-th row
+    and column votes); ``per_pixel_latency``: correct each pixel's latency for its own distance
+    through the time-map law; ``layer_split``: a second latency per block for a second
+    depth layer (a thin object in front of a wall); ``reflectance_max`` and
+    ``latency_tolerance_us``: the latency floor rule; ``refine`` (+ ``refine_half_window``
+    rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit;
+    ``outlier_filter`` + ``min_support``: neighbours a pixel needs; ``min_depth_m`` /
+    ``max_depth_m``: valid depth range; ``backend``: ``numba``/``numpy``/None (auto).
+    """
+
+    time_statistic: str = 'first'
+    cluster_us: float = 4.0
+    scan_window_us: float = None
+    latency_block_px: int = 16
+    latency_step: int = 4
+    per_pixel_latency: bool = True
+    layer_split: bool = True
+    reflectance_max: float = 1.0
+    latency_tolerance_us: float = 4.0
+    refine: bool = True
+    refine_half_window: int = 5
+    refine_jump_lines: int = 3
+    refine_reject_lines: float = 0.75
+    outlier_filter: bool = True
+    min_support: int = 1
+    min_depth_m: float = 0.2
+    max_depth_m: float = 3.0
+    backend: str = None
+
+    def validated(self):
+        """Return ``self`` or raise :class:`DepthConfigError` naming the bad field."""
+        if self.time_statistic not in TIME_STATISTICS:
+            _fail('time_statistic', self.time_statistic, f'one of {TIME_STATISTICS}')
+        checks = {
+            'cluster_us': (0.1, 1000.0), 'latency_block_px': (4, 128),
+            'latency_step': (1, 8),
+            'reflectance_max': (1e-3, 10.0), 'latency_tolerance_us': (0.0, 100.0),
+            'refine_half_window': (1, 50), 'refine_jump_lines': (1, 50),
+            'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
+            'min_depth_m': (0.01, 100.0), 'max_depth_m': (0.02, 1000.0),
+        }
+        for name, (lo, hi) in checks.items():
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and lo <= value <= hi):
+                _fail(name, value, f'a number in [{lo}, {hi}]')
+        if self.min_depth_m >= self.max_depth_m:
+            _fail('min_depth_m', self.min_depth_m, f'< max_depth_m ({self.max_depth_m})')
+        if self.scan_window_us is not None and not 100.0 <= self.scan_window_us <= 1e6:
+            _fail('scan_window_us', self.scan_window_us, 'None or in [100, 1e6] us')
+        resolve_backend(self.backend)
+        return self
+
+    def with_changes(self, **changes):
+        """Return a validated copy with some fields changed."""
+        return replace(self, **changes).validated()
+
+    @classmethod
+    def field_names(cls):
+        return tuple(f.name for f in fields(cls))
+
+
+def _fail(name, value, expected):
+    raise DepthConfigError(f'depth config {name}={value!r}: expected {expected}')
+
+
+@dataclass
+class DepthResult:
+    """Depth of one scan and its intermediate maps (all (H, W)).
+
+    ``depth`` float32 [m] (NaN = none); ``line`` float32 fractional projector line used
+    (NaN = none); ``line_integer`` int32 decoded line (-1 = none); ``time_us`` float32 time
+    map [µs since the origin]; ``latency_us`` float32 latency field [µs]; ``stats``: pixel
+    counts (``pixels_with_events``, ``decoded``, ``refined``, ``rejected_support``,
+    ``valid``) and ``ms``: per-stage timings [ms].
+    """
+
+    depth: np.ndarray
+    line: np.ndarray
+    line_integer: np.ndarray
+    time_us: np.ndarray
+    latency_us: np.ndarray
+    stats: dict = field(default_factory=dict)
+    ms: dict = field(default_factory=dict)
+
+    @property
+    def fill_count(self):
+        return int(np.count_nonzero(np.isfinite(self.depth)))
+
+
+class DepthEstimator:
+    """Depth from the events of one scan for a calibrated camera + raster projector."""
+
+    def __init__(self, calib, config=None):
+        self.calibration = cal.load_calibration(calib)
+        self.config = (config or DepthConfig()).validated()
+        self.geometry = geo.build_geometry(self.calibration)
+        self._configure()
+
+    def _configure(self):
+        c = self.config
+        self.backend = resolve_backend(c.backend)
+        self.prior = lf.LatencyPrior.from_calibration(self.calibration, c.reflectance_max,
+                                                      c.latency_tolerance_us)
+        self.block_model = lf.BlockModel(self.geometry, self.calibration.extrinsics.T,
+                                         c.latency_block_px)
+        self.scan_window_us = float(c.scan_window_us or self.geometry.frame_period_us)
+
+    def reconfigure(self, config):
+        """Apply a new :class:`DepthConfig` (geometry kept)."""
+        self.config = config.validated()
+        self._configure()
+
+    @property
+    def shape(self):
+        return self.geometry.shape
+
+    def time_map(self, events, origin_us):
+        """Return the :class:`~.time_map.TimeMap` of one scan's events."""
+        c = self.config
+        return build_time_map(events, origin_us, self.scan_window_us, self.geometry.width,
+                              self.geometry.height, c.time_statistic, c.cluster_us,
+                              self.backend)
+
+    def depth_from_events(self, events, origin_us, time_offset_us=0.0, power=1.0):
+        """Return the :class:`DepthResult` of ``events`` (``EVENT_DTYPE``) of one scan.
+
+        ``origin_us``: sensor time of the scan's trigger (frame start) [µs]; ``power``: the
+        projector power 0–1 in force (RigState.power; scales the latency floor).
+        """
+        t0 = time.perf_counter()
+        tm = self.time_map(events, origin_us)
+        t1 = time.perf_counter()
+        result = self.depth_from_time_map(tm.time_us, time_offset_us, power)
+        result.ms['time_map'] = 1e3 * (t1 - t0)
+        result.ms['total'] = result.ms['time_map'] + result.ms['depth']
+        result.stats.update(events_used=tm.used, events_out_of_bounds=tm.out_of_bounds,
+                            events_outside_window=tm.outside_window)
+        return result
+
+    def prior_for(self, power=1.0):
+        """Return the latency prior with the projector ``power`` in the brightest surface."""
+        if power is None or power == 1.0 or not 0.0 < power <= 1.0:
+            return self.prior
+        return replace(self.prior, reflectance_max=self.prior.reflectance_max * float(power))
+
+    def latency_field(self, tmap, time_offset_us=0.0, power=1.0):
+        """Return the :class:`~.latency_field.LatencyField` of a time map."""
+        c = self.config
+        return lf.estimate_latency_field(tmap, self.geometry, self.block_model,
+                                         self.prior_for(power),
+                                         c.latency_block_px, time_offset_us=time_offset_us,
+                                         row_step=c.latency_step,
+                                         per_pixel=c.per_pixel_latency, backend=self.backend)
+
+    def depth_from_time_map(self, tmap, time_offset_us=0.0, power=1.0):
+        """Return the :class:`DepthResult` of a time map (H, W) float32 [µs since origin]."""
+        c = self.config
+        g = self.geometry
+        prior = self.prior_for(power)
+        tmap = np.ascontiguousarray(tmap, np.float32)
+        ms = {}
+        t = time.perf_counter()
+        field_ = self.latency_field(tmap, time_offset_us, power)
+        ms['latency'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        line_int, resid, depth0 = ln.decode_lines(tmap, field_.pixel_us, g,
+                                                  field_.inverse_reflectance, prior,
+                                                  self.backend)
+        ms['decode'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        layer_blocks = relabelled = 0
+        if c.layer_split:
+            layer = lf.estimate_layer(tmap, depth0, g, self.block_model, prior,
+                                      c.latency_block_px, backend=self.backend)
+            layer_blocks = layer.count
+            if layer_blocks:
+                relabelled = ln.redecode_layer(tmap, depth0, line_int, resid, layer, g,
+                                               c.latency_block_px, prior, self.backend)
+        ms['layer'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        fit = None
+        if c.refine:
+            fit = ln.refine_lines(line_int, c.refine_half_window, c.refine_jump_lines,
+                                  c.refine_reject_lines, self.backend)
+        ms['refine'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        support = c.min_support if c.outlier_filter else 0
+        line, depth, rejected = self.finalize(line_int, fit, support)
+        ms['finalize'] = 1e3 * (time.perf_counter() - t)
+        ms['depth'] = sum(ms.values())
+        stats = {'pixels_with_events': int(np.count_nonzero(np.isfinite(tmap))),
+                 'decoded': int(np.count_nonzero(line_int >= 0)),
+                 'rejected_support': int(rejected), 'layer_blocks': int(layer_blocks),
+                 'layer_relabelled': int(relabelled),
+                 'valid': int(np.count_nonzero(np.isfinite(depth))),
+                 'ambiguous_blocks': int(np.count_nonzero(field_.ambiguous))}
+        return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,
+                           latency_us=field_.pixel_us, stats=stats, ms=ms)
+
+    def finalize(self, line_int, fit, min_support):
+        """Line choice (fit, else integer), support filter and triangulation.
+
+        Returns ``(line float32 (H, W), depth float32 (H, W) [m], rejected pixels)``.
+        """
+        c = self.config
+        g = self.geometry
+        if self.backend == 'numba':
+            empty = np.zeros((0, 0), np.float32)
+            support = ln.support_count(line_int, c.refine_jump_lines, self.backend) \
+                if min_support > 0 else np.zeros((0, 0), np.uint8)
+            out_line = np.empty(line_int.shape, np.float32)
+            out_depth = np.empty(line_int.shape, np.float32)
+            rejected = numba_kernels().finalize(
+                line_int, fit if fit is not None else empty, support, int(min_support),
+                bool(g.analytic), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta,
+                g.ray_a, g.ray_b, g.ray_x, g.ray_y, g.plane_normal, g.plane_offset,
+                g.plane_table_steps, c.min_depth_m, c.max_depth_m, out_line, out_depth)
+            return out_line, out_depth, rejected
+        line = line_int.astype(np.float32)
+        line[line_int < 0] = np.nan
+        if fit is not None:
+            line = np.where(np.isfinite(fit), fit, line).astype(np.float32)
+        rejected = 0
+        if min_support > 0:
+            weak = (ln.support_count(line_int, c.refine_jump_lines, 'numpy') < min_support) \
+                & (line_int >= 0)
+            rejected = int(np.count_nonzero(weak))
+            line[weak] = np.nan
+        return line, self.triangulate(line), rejected
+
+    def triangulate(self, line):
+        """Depth (H, W) float32 [m] of fractional lines (H, W); NaN outside the range."""
+        c = self.config
+        z = geo.depth_from_line(self.geometry, np.asarray(line, np.float32))
+        with np.errstate(invalid='ignore'):
+            return np.where((z >= c.min_depth_m) & (z <= c.max_depth_m), z,
+                            np.nan).astype(np.float32)

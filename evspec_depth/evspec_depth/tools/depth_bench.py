@@ -1,0 +1,196 @@
+"""depth_bench: per-scan speed of depth on one core, and the live node's latency.
+
+Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded; scene
+``plane`` at 0.6 m ≈ 307 k events by default). Measured per scan, medians and p95:
+
+- ``median_ms`` / ``p95_ms``: depth from decoded events (``DepthEstimator.
+  depth_from_events``: time map, latency field, lines, refinement, filter, triangulation);
+- ``with_decode_median_ms`` / ``with_decode_p95_ms``: EVT 3.0 decode of the scan's bytes +
+  depth + building the ``depth/image`` and ``depth/points`` messages
+  (``evspec_depth.conversions``);
+- ``stages_median_ms``: the pipeline's stages;
+- ``latency_ms`` / ``latency_p95_ms`` (unless ``--no-latency``): driver_node (virtual rig,
+  real time) and depth_node in one process on a private ROS domain; per received
+  ``depth/image``: receive time − ``header.stamp`` (the ROS time the driver closed the
+  packet holding the scan's last event), i.e. scan end → depth image in the subscriber;
+  ``node_latency_median_ms``: the node's own part (receive of that packet → publish);
+  ``--rate`` slows the virtual rig when the machine cannot sustain 60 scans/s.
+
+Runs on one core: numba kernels are single threaded and the BLAS / OpenMP pools are pinned
+to one thread. The last stdout line is the JSON.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+for _name in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS',
+              'NUMBA_NUM_THREADS'):
+    os.environ.setdefault(_name, '1')
+
+import numpy as np  # noqa: E402
+
+from evspec_depth.tools.common import (add_depth_options, depth_config, fail,  # noqa: E402
+                                       percentile, print_json)
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(prog='depth_bench', description=__doc__.split('\n')[0])
+    parser.add_argument('--calib', default='portable')
+    parser.add_argument('--scene', default='plane')
+    parser.add_argument('--distance-m', type=float, default=0.6)
+    parser.add_argument('--frames', type=int, default=30, help='scans timed')
+    parser.add_argument('--warmup', type=int, default=3, help='scans before timing')
+    parser.add_argument('--repeats', type=int, default=1, help='timings per scan')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--no-latency', action='store_true', help='skip the live-node part')
+    parser.add_argument('--latency-s', type=float, default=6.0,
+                        help='seconds of live streaming for the latency')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help="driver_node's time factor for the live part (1 = 60 scans/s; "
+                             'lower when the machine cannot sustain 60 Hz)')
+    parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
+    add_depth_options(parser)
+    return parser
+
+
+def simulate(calib, scene, distance_m, frames, seed):
+    """EVT 3.0 bytes, decoded events and trigger times of ``frames`` rig frames."""
+    from evspec_driver.core.evt3 import Evt3Decoder
+    from evspec_driver.core.virtual_rig import VirtualRig
+    rig = VirtualRig(scene, calib, seed=seed, encode=True,
+                     scene_params={'distance_m': distance_m})
+    out = []
+    decoder = Evt3Decoder(rig.width, rig.height)
+    for _ in range(frames):
+        frame = rig.frame()
+        events, triggers = decoder.decode(frame.evt3)
+        out.append((frame.evt3, events, int(triggers['t'][0])))
+    return out
+
+
+def bench_scans(estimator, scans, warmup, repeats):
+    """Time depth alone and decode + depth + messages per scan; return the timing dict."""
+    from builtin_interfaces.msg import Time
+    from std_msgs.msg import Header
+
+    from evspec_depth import conversions as conv
+    from evspec_driver.core.evt3 import Evt3Decoder
+    g = estimator.geometry
+    header = Header(stamp=Time(sec=1, nanosec=0), frame_id='evspec_camera_optical_frame')
+    depth_ms, full_ms, stages = [], [], {}
+    decoder = Evt3Decoder(g.width, g.height)
+    for i, (payload, events, origin) in enumerate(scans):
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            result = estimator.depth_from_events(events, origin)
+            t1 = time.perf_counter()
+            decoder.reset()
+            t2 = time.perf_counter()
+            ev, _ = decoder.decode(payload)
+            result = estimator.depth_from_events(ev, origin)
+            conv.depth_image_msg(result.depth, header)
+            conv.pointcloud_msg(result.depth, g.ray_x, g.ray_y, header)
+            t3 = time.perf_counter()
+            if i < warmup:
+                continue
+            depth_ms.append(1e3 * (t1 - t0))
+            full_ms.append(1e3 * (t3 - t2))
+            for k, v in result.ms.items():
+                stages.setdefault(k, []).append(v)
+    return {
+        'median_ms': percentile(depth_ms, 50), 'p95_ms': percentile(depth_ms, 95),
+        'with_decode_median_ms': percentile(full_ms, 50),
+        'with_decode_p95_ms': percentile(full_ms, 95),
+        'events_per_scan': int(np.median([s[1].size for s in scans])),
+        'scans_timed': len(depth_ms),
+        'stages_median_ms': {k: round(percentile(v, 50), 3) for k, v in stages.items()},
+        'fill_rate': result.stats['valid'] / max(result.stats['pixels_with_events'], 1),
+    }
+
+
+def live_latency(scene, distance_m, seconds, rate=1.0):
+    """Receive − stamp of depth/image with driver_node + depth_node in one process."""
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+
+    from evspec_depth.depth_node import DepthNode
+    from evspec_driver.driver_node import DriverNode
+    from evspec_driver.ros_utils import SENSOR_QOS
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=100 + os.getpid() % 100)
+    executor = MultiThreadedExecutor(num_threads=2, context=context)
+    nodes = []
+    try:
+        driver = DriverNode(context=context, parameter_overrides=[
+            Parameter('scene', value=scene), Parameter('scene_distance_m', value=distance_m),
+            Parameter('rate', value=float(rate))])
+        depth = DepthNode(context=context)
+        client = Node('depth_bench_client', context=context)
+        nodes = [driver, depth, client]
+        latencies = []
+
+        def on_image(msg):
+            now = client.get_clock().now().nanoseconds
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            latencies.append((now - stamp) / 1e6)
+
+        client.create_subscription(Image, 'depth/image', on_image, SENSOR_QOS)
+        for node in nodes:
+            executor.add_node(node)
+        deadline = time.monotonic() + seconds + 5.0
+        started = None
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+            if latencies and started is None:
+                started = time.monotonic()
+                latencies.clear()           # drop the start-up scans (JIT, discovery)
+                deadline = started + seconds
+        process = sorted(depth.process_ms)
+        return {'latency_ms': percentile(latencies, 50), 'latency_p95_ms':
+                percentile(latencies, 95), 'latency_samples': len(latencies),
+                'live_rate': rate, 'scans_per_s': len(latencies) / seconds,
+                'node_latency_median_ms': percentile(list(depth.latency_ms), 50),
+                'node_processing_median_ms': percentile(process, 50),
+                'node_dropped_scans': int(depth.counters['dropped_scans']),
+                'driver_pacing_resets': int(driver.counters['pacing_resets'])}
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown(timeout_sec=1.0)
+        rclpy.try_shutdown(context=context)
+
+
+def main(argv=None):
+    """Entry point of ``ros2 run evspec_depth depth_bench``."""
+    args = build_parser().parse_args(argv)
+    if args.quick:
+        args.frames, args.warmup, args.no_latency = 5, 1, True
+    try:
+        from evspec_depth.core.pipeline import DepthEstimator
+        estimator = DepthEstimator(args.calib, depth_config(args))
+        scans = simulate(args.calib, args.scene, args.distance_m, args.frames + args.warmup,
+                         args.seed)
+        payload = bench_scans(estimator, scans, args.warmup, args.repeats)
+        payload.update(scene=args.scene, distance_m=args.distance_m,
+                       backend=estimator.backend, cpu_count=os.cpu_count(),
+                       load_average=list(os.getloadavg()))
+        if not args.no_latency:
+            payload.update(live_latency(args.scene, args.distance_m, args.latency_s, args.rate))
+    except (ValueError, OSError) as error:
+        return fail('depth_bench', str(error))
+    print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth+msgs '
+          f'{payload["with_decode_median_ms"]:.2f} ms, {payload["events_per_scan"]} events '
+          'per scan')
+    print_json(payload)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""Core unit tests with analytic answers: geometry, time map, decode, refinement, backends."""
+
+import numpy as np
+import pytest
+from conftest import plane_time_map
+
+from evspec_depth.core import geometry as geo
+from evspec_depth.core import latency_field as lf
+from evspec_depth.core import lines as ln
+from evspec_depth.core.pipeline import DepthConfig, DepthConfigError, DepthEstimator
+from evspec_depth.core.time_map import TimeMapError, build_time_map
+from evspec_driver.core.events import EVENT_DTYPE
+
+BACKENDS = ('numpy', 'numba')
+
+
+def test_triangulating_the_line_of_a_plane_gives_its_depth(calib, estimator):
+    line = geo.line_from_depth(calib, np.full((480, 640), 0.8))
+    z = geo.depth_from_line(estimator.geometry, line)
+    assert np.nanmax(np.abs(z - 0.8)) < 1e-5
+    for backend in BACKENDS:
+        est = DepthEstimator(calib, DepthConfig(backend=backend))
+        np.testing.assert_allclose(est.triangulate(line), 0.8, atol=1e-5)
+
+
+def test_light_plane_table_matches_the_closed_form(calib, estimator):
+    g = estimator.geometry
+    line = np.linspace(0.0, 719.0, 480 * 640).reshape(480, 640)
+    closed = geo.depth_from_line(g, line)
+    table = geo.depth_from_line(g.__class__(**{**g.__dict__, 'analytic': False}), line)
+    ok = np.isfinite(closed) & (closed < 5)
+    assert np.nanmax(np.abs(closed[ok] - table[ok]) / closed[ok]) < 1e-6
+
+
+def _events(records):
+    ev = np.zeros(len(records), EVENT_DTYPE)
+    for i, (t, x, y, p) in enumerate(records):
+        ev[i] = (t, x, y, p)
+    return ev
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_time_map_statistics(backend):
+    origin = 1000
+    ev = _events([(1010, 1, 0, 1), (1012, 1, 0, 1), (1013, 1, 0, 0), (1040, 1, 0, 1),
+                  (1020, 2, 0, 1), (1005, 3, 0, 0), (1030, 700, 0, 1), (999, 4, 0, 1),
+                  (1100, 0, 1, 1)])
+    expect = {'first': 10.0, 'last': 40.0, 'mean': (10 + 12 + 40) / 3,
+              'robust_mean': 11.0}
+    for name, value in expect.items():
+        tm = build_time_map(ev, origin, 1000.0, 8, 2, name, cluster_us=14.0, backend=backend)
+        assert tm.time_us[0, 1] == pytest.approx(value), name
+        assert tm.time_us[0, 2] == 20.0 and tm.time_us[1, 0] == 100.0
+        assert np.isnan(tm.time_us[0, 3]) and np.isnan(tm.time_us[0, 4])  # OFF only / early
+        assert tm.on_count[0, 1] == 3 and tm.out_of_bounds == 1 and tm.outside_window == 1
+    with pytest.raises(TimeMapError):
+        build_time_map(ev, origin, 1000.0, 8, 2, 'median')
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_exact_times_decode_to_the_rounded_line(calib, estimator, backend):
+    g = estimator.geometry
+    tmap, truth = plane_time_map(calib, 0.9, latency_us=7.0)
+    latency = np.full(tmap.shape, 7.0, np.float32)
+    line, resid, depth = ln.decode_lines(tmap, latency, g, backend=backend)
+    valid = line >= 0
+    assert valid.mean() > 0.999
+    np.testing.assert_array_equal(line[valid], np.rint(truth[valid]))
+    assert np.nanmax(np.abs(resid)) < 0.1   # phase tables at the nominal 1 m: ~0.03 us
+    assert np.nanmax(np.abs(depth[valid] - 0.9)) < 0.03   # the integer line's depth
+
+
+def test_refinement_recovers_the_fraction_of_a_rounded_ramp():
+    rows = np.arange(480, dtype=np.float64)[:, None]
+    true = 40.0 + 1.13 * rows + np.linspace(0, 0.7, 640)[None, :]
+    integer = np.rint(true).astype(np.int32)
+    integer[240, 320] += 1                         # an off-by-one decode is corrected
+    for backend in BACKENDS:
+        fit = ln.refine_lines(integer, half_window=8, backend=backend)
+        err = (fit - true)[8:-8]
+        assert np.sqrt(np.mean(err ** 2)) < 0.06
+        assert abs(fit[240, 320] - true[240, 320]) < 0.15
+    assert np.sqrt(np.mean((integer - true) ** 2)) > 0.25
+
+
+def test_support_filter_counts_agreeing_neighbours():
+    line = np.full((5, 5), 100, np.int32)
+    line[2, 2] = 400          # an isolated outlier
+    line[0, 0] = -1
+    for backend in BACKENDS:
+        support = ln.support_count(line, 3, backend)
+        assert support[2, 2] == 0 and support[2, 1] == 7 and support[4, 4] == 3
+        assert support[0, 0] == 0 and support[1, 1] == 6
+
+
+@pytest.mark.parametrize('latency', [6.0, 20.0, 30.0])
+def test_latency_field_recovers_a_constant_latency(calib, estimator, latency):
+    tmap, _ = plane_time_map(calib, 0.8, latency, jitter_us=1.0, seed=3)
+    fld = estimator.latency_field(tmap)
+    assert np.median(np.abs(fld.pixel_us - latency)) < 0.5
+    assert np.percentile(np.abs(fld.pixel_us - latency), 99) < 2.0
+    assert fld.ambiguous.any()            # the centre columns tie L with L + T ...
+    assert np.all(np.abs(fld.block_us[fld.ambiguous] - latency) < 2.0)   # ... resolved
+
+
+def test_latency_floor_picks_the_multiple_of_two_line_periods(calib):
+    prior = lf.LatencyPrior(5.0, (2.0,), reflectance_max=1.0, tolerance_us=4.0)
+    assert prior.floor_us(np.array(1.0)) == pytest.approx(7.0)
+    np.testing.assert_allclose(prior.inverse_current(prior.law_us(np.array([0.5, 3.0]))),
+                               [0.5, 3.0])
+    period = 2 * calib.scan.line_period_us
+    got = lf.unwrap_to_floor(np.array([1.0, 20.0]), lambda lat: np.array([1.0, 1.0]),
+                             prior, period)
+    np.testing.assert_allclose(got, [1.0 + period, 20.0])
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_pipeline_on_an_exact_plane(calib, backend):
+    tmap, _ = plane_time_map(calib, 0.9, 7.5, jitter_us=0.5, seed=1)
+    est = DepthEstimator(calib, DepthConfig(backend=backend))
+    result = est.depth_from_time_map(tmap)
+    valid = np.isfinite(result.depth)
+    assert valid.mean() > 0.99
+    err = result.depth[valid] - 0.9
+    assert np.sqrt(np.mean(err ** 2)) < 0.002
+    unrefined = DepthEstimator(calib, DepthConfig(backend=backend, refine=False))
+    err0 = unrefined.depth_from_time_map(tmap).depth - 0.9
+    assert np.sqrt(np.nanmean(err0 ** 2)) > 2 * np.sqrt(np.mean(err ** 2))
+
+
+def test_backends_agree_on_a_rig_scan(calib, plane_frames):
+    frames, _ = plane_frames
+    f = frames[1]
+    origin = int(f.triggers['t'][0])
+    a = DepthEstimator(calib, DepthConfig(backend='numba')).depth_from_events(f.events, origin)
+    b = DepthEstimator(calib, DepthConfig(backend='numpy')).depth_from_events(f.events, origin)
+    both = np.isfinite(a.depth) & np.isfinite(b.depth)
+    assert np.count_nonzero(np.isfinite(a.depth) ^ np.isfinite(b.depth)) <= 0.002 * both.sum()
+    assert np.mean(np.abs(a.depth[both] - b.depth[both]) < 1e-4) > 0.998
+
+
+def test_rig_scan_depth_matches_the_ground_truth(calib, estimator, plane_frames):
+    frames, gt = plane_frames
+    f = frames[1]
+    result = estimator.depth_from_events(f.events, int(f.triggers['t'][0]))
+    lit = gt['lit'] & np.isfinite(gt['depth'])
+    roi = np.zeros(lit.shape, bool)
+    roi[120:360, 160:480] = True
+    have = lit & roi & np.isfinite(result.depth)
+    assert have.sum() / (lit & roi).sum() > 0.99
+    err = result.depth[have] - gt['depth'][have]
+    assert np.sqrt(np.mean(err ** 2)) < 0.002
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(DepthConfigError, match='min_support'):
+        DepthConfig(min_support=12).validated()
+    with pytest.raises(DepthConfigError, match='time_statistic'):
+        DepthConfig(time_statistic='median').validated()
+    with pytest.raises(DepthConfigError, match='min_depth_m'):
+        DepthConfig(min_depth_m=2.0, max_depth_m=1.0).validated()

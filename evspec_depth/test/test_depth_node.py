@@ -1,0 +1,116 @@
+"""depth_node in-process: driver_node's virtual rig (plane) → depth/image, points, info."""
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from evspec_depth import conversions as conv
+from evspec_depth.depth_node import DepthNode
+from evspec_driver.driver_node import DriverNode
+from evspec_driver.ros_utils import SENSOR_QOS
+
+PLANE_M = 0.7
+
+
+def test_depth_of_the_live_virtual_plane(ros):
+    ros.add(DriverNode(context=ros.context, parameter_overrides=[
+        Parameter('scene', value='plane'), Parameter('scene_distance_m', value=PLANE_M)]))
+    depth = ros.add(DepthNode(context=ros.context))
+    client = ros.add(Node('depth_client', context=ros.context))
+    got = {'image': [], 'points': [], 'info': []}
+    client.create_subscription(Image, 'depth/image', got['image'].append, SENSOR_QOS)
+    client.create_subscription(PointCloud2, 'depth/points', got['points'].append, SENSOR_QOS)
+    client.create_subscription(CameraInfo, 'depth/camera_info', got['info'].append, SENSOR_QOS)
+    assert ros.spin_until(lambda: len(got['image']) >= 2 and got['points'] and got['info'],
+                          40.0), dict(depth.counters)
+    image = got['image'][-1]
+    assert image.encoding == '32FC1' and (image.width, image.height) == (640, 480)
+    assert image.header.frame_id == 'evspec_camera_optical_frame'
+    z = conv.image_to_numpy(image)
+    valid = np.isfinite(z)
+    assert valid.mean() > 0.95, valid.mean()
+    assert abs(float(np.median(z[valid])) - PLANE_M) < 0.003
+    assert float(np.sqrt(np.mean((z[valid] - PLANE_M) ** 2))) < 0.005
+    points = got['points'][-1]
+    twin = [m for m in got['image'] if m.header.stamp == points.header.stamp]
+    cloud = conv.pointcloud2_to_numpy(points)
+    assert cloud.shape == (480, 640) and not points.is_dense
+    if twin:   # the cloud of a scan holds that scan's depth as z
+        np.testing.assert_array_equal(cloud['z'], conv.image_to_numpy(twin[0]))
+    stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in got['image']}
+    assert any((i.header.stamp.sec, i.header.stamp.nanosec) in stamps for i in got['info'])
+    assert got['info'][-1].width == 640 and got['info'][-1].k[0] > 0
+    assert depth.counters['bad_packets'] == 0 and depth.counters['scans'] >= 2
+
+
+def _packet(payload, encoding='evt3', width=640, height=480, seq=0):
+    from evspec_msgs.msg import EventPacket
+    from evspec_driver.conversions import set_packet_bytes
+    msg = EventPacket(width=width, height=height, seq=seq, encoding=encoding,
+                      is_bigendian=False)
+    msg.header.frame_id = 'evspec_camera_optical_frame'
+    return set_packet_bytes(msg, payload)
+
+
+def test_bad_input_is_counted_and_dropped(ros, plane_frames):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from evspec_driver.core.events import EVENT_DTYPE, TRIGGER_DTYPE
+    from evspec_driver.core.evt3 import Evt3Encoder
+    from evspec_driver.core.packets import EventPacketizer
+    from evspec_driver.ros_utils import events_qos
+    from evspec_msgs.msg import EventPacket
+    frames, _ = plane_frames
+    depth = ros.add(DepthNode(context=ros.context))
+    client = ros.add(Node('bad_input_client', context=ros.context))
+    pub = client.create_publisher(EventPacket, 'events', events_qos(100))
+    images, diagnostics = [], []
+    client.create_subscription(Image, 'depth/image', images.append, SENSOR_QOS)
+    client.create_subscription(DiagnosticArray, '/diagnostics', diagnostics.append, 10)
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0, 10.0)
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    good = [c.payload for f in frames for c in packetizer.feed(f.events, f.triggers)]
+    good += [c.payload for c in packetizer.flush()]
+    outside = np.zeros(3, EVENT_DTYPE)
+    outside['t'], outside['x'], outside['y'], outside['p'] = 6000, [700, 1000, 5], 10, 1
+    seq = iter(range(10_000))
+
+    def send(payloads, **kw):
+        for p in payloads:
+            pub.publish(_packet(p, seq=next(seq), **kw))
+            ros.spin_for(0.005)
+
+    send([b'\x00\x00'], encoding='evt4')                       # unknown encoding
+    send([good[0][:3]])                                          # truncated word
+    send([good[0]], width=1280, height=720)                      # calibration mismatch
+    send([Evt3Encoder(2048, 2048).encode(outside)])              # outside the sensor
+    send(good)                                                   # two scans of a plane
+    trig = np.zeros(2, TRIGGER_DTYPE)
+    trig['t'], trig['p'] = [5000 + 2 * 16667, 5000 + 3 * 16667], 1
+    send([Evt3Encoder(640, 480).encode(np.zeros(0, EVENT_DTYPE), trig)])  # an empty scan
+    assert ros.spin_until(lambda: len(images) >= 2, 20.0), dict(depth.counters)
+    send(good)                                                   # time goes back: bag loop
+    assert ros.spin_until(lambda: len(images) >= 3 and depth.counters['resets'] >= 1, 20.0)
+    assert ros.spin_until(lambda: depth.counters['empty_scans'] >= 1, 5.0)
+    c = depth.counters
+    assert c['bad_packets'] == 2 and c['geometry_mismatch'] == 1, dict(c)
+    assert depth.decoder.counters()['out_of_bounds'] == 2
+    assert c['processing_errors'] == 0 and depth._worker.is_alive()
+    z = conv.image_to_numpy(images[-1])
+    assert abs(float(np.nanmedian(z)) - 0.7) < 0.005
+    assert ros.spin_until(lambda: any(
+        {kv.key: kv.value for kv in d.status[0].values}.get('camera_info') == 'missing'
+        for d in diagnostics if d.status and 'evspec_depth' in d.status[0].name), 5.0)
+
+
+def test_a_bad_parameter_is_refused_with_its_range(ros):
+    depth = ros.add(DepthNode(context=ros.context))
+    result = depth.set_parameters([Parameter('time_statistic', value='median')])[0]
+    assert not result.successful and 'time_statistic' in result.reason
+    result = depth.set_parameters([Parameter('refine_half_window', value=8)])[0]
+    assert result.successful
+    import pytest
+    with pytest.raises(ValueError, match='min_depth_m'):
+        DepthNode(context=ros.context, parameter_overrides=[
+            Parameter('min_depth_m', value=2.0), Parameter('max_depth_m', value=1.0)])

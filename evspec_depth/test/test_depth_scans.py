@@ -1,0 +1,137 @@
+"""Scan assembly (triggers, blanking gaps, phase lock, states, resets) and the stream."""
+
+import numpy as np
+import pytest
+
+from evspec_depth.core.scans import (PROJECTOR_FLASH, PROJECTOR_SCAN, RigTimeline,
+                                     ScanAssembler)
+from evspec_depth.core.stream import DepthStream, PacketDecoder, PacketError
+from evspec_driver.core.events import EVENT_DTYPE, TRIGGER_DTYPE
+from evspec_driver.core.packets import EventPacketizer
+
+PERIOD = 16667
+
+
+def synthetic_frames(n, start=1000, per_frame=3000, triggers=True, seed=0):
+    """Events spread over the 13 ms active part of ``n`` frames (+ a few in blanking)."""
+    rng = np.random.default_rng(seed)
+    ev, tr = [], []
+    for k in range(n):
+        t0 = start + k * PERIOD
+        t = np.sort(t0 + 20 + rng.integers(0, 13000, per_frame))
+        blank = t0 + 13500 + rng.integers(0, 3000, 3)
+        frame = np.zeros(t.size + blank.size, EVENT_DTYPE)
+        frame['t'] = np.sort(np.concatenate([t, blank]))
+        frame['x'] = rng.integers(0, 640, frame.size)
+        frame['y'] = rng.integers(0, 480, frame.size)
+        frame['p'] = 1
+        ev.append(frame)
+        if triggers:
+            trig = np.zeros(1, TRIGGER_DTYPE)
+            trig['t'], trig['p'] = t0, 1
+            tr.append(trig)
+    events = np.concatenate(ev)
+    trigs = np.concatenate(tr) if tr else np.zeros(0, TRIGGER_DTYPE)
+    return events, trigs
+
+
+def feed(assembler, events, triggers, chunk_us=1000):
+    """Push in 1 ms chunks, as packets would arrive; return all scans."""
+    scans = []
+    t_end = int(events['t'][-1]) + 1
+    t_start = min(int(events['t'][0]), int(triggers['t'][0]) if triggers.size else 1 << 62)
+    for lo in range(t_start, t_end, chunk_us):
+        e = events[(events['t'] >= lo) & (events['t'] < lo + chunk_us)]
+        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + chunk_us)]
+        got, _ = assembler.push(e, tr, token=lo)
+        scans += got
+    return scans + assembler.flush()
+
+
+def test_scans_start_at_triggers_and_close_after_the_active_part():
+    events, triggers = synthetic_frames(4)
+    asm = ScanAssembler(tail_us=600)
+    scans = feed(asm, events, triggers)
+    assert [s.origin_us for s in scans] == [1000 + k * PERIOD for k in range(4)]
+    assert all(s.origin_source == 'trigger' for s in scans)
+    assert all(s.event_count == 3000 for s in scans)       # blanking events left out
+    assert asm.counters['events_between_scans'] == 12
+    assert scans[0].tokens[0] == 1000 and scans[0].t_last_us < 1000 + 13600
+
+
+def test_a_missing_trigger_is_replaced_by_the_phase_locked_origin():
+    events, triggers = synthetic_frames(4)
+    asm = ScanAssembler()
+    scans = feed(asm, events, triggers[[0, 1, 3]])
+    assert [s.origin_us for s in scans] == [1000 + k * PERIOD for k in range(4)]
+    assert [s.origin_source for s in scans] == ['trigger', 'trigger', 'locked', 'trigger']
+    assert asm.counters['missed_triggers'] == 1
+
+
+def test_without_triggers_scans_are_cut_at_the_blanking_gap():
+    events, _ = synthetic_frames(3)
+    asm = ScanAssembler(use_triggers=False)
+    scans = feed(asm, events, np.zeros(0, TRIGGER_DTYPE))
+    assert len(scans) == 3 and all(s.origin_source == 'gap' for s in scans)
+    for k, s in enumerate(scans):
+        assert abs(s.events['t'][0] - (1020 + k * PERIOD)) < 100
+        assert s.event_count >= 2990
+
+
+def test_flash_states_are_not_scans_and_time_going_back_resets():
+    events, triggers = synthetic_frames(3)
+    timeline = RigTimeline()
+    timeline.add(0, PROJECTOR_SCAN)
+    timeline.add(1000 + PERIOD, PROJECTOR_FLASH)
+    timeline.add(1000 + 2 * PERIOD, PROJECTOR_SCAN, power=0.5)
+    asm = ScanAssembler(timeline=timeline)
+    scans = feed(asm, events, triggers)
+    assert [s.origin_us for s in scans] == [1000, 1000 + 2 * PERIOD]
+    assert asm.counters['not_scan'] == 1 and timeline.power_at(1000 + 2 * PERIOD) == 0.5
+    again, reset = asm.push(events[:10], triggers[:1])
+    assert reset and asm.resets == 1
+
+
+def test_an_empty_scan_is_counted():
+    asm = ScanAssembler()
+    trig = np.zeros(2, TRIGGER_DTYPE)
+    trig['t'], trig['p'] = [1000, 1000 + PERIOD], 1
+    scans, _ = asm.push(np.zeros(0, EVENT_DTYPE), trig)
+    assert len(scans) == 1 and scans[0].event_count == 0
+    assert asm.counters['empty_scans'] == 1
+
+
+def test_packet_decoder_rejects_unknown_encodings_and_wrong_geometry():
+    dec = PacketDecoder(640, 480)
+    with pytest.raises(PacketError, match='encoding'):
+        dec.decode(b'\x00\x00', 'evt4')
+    with pytest.raises(PacketError, match='1280x720'):
+        dec.decode(b'\x00\x00', 'evt3', 1280, 720)
+
+
+@pytest.mark.parametrize('use_triggers', [True, False])
+def test_stream_depth_with_and_without_triggers(calib, plane_frames, use_triggers):
+    frames, gt = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    chunks = []
+    for f in frames:
+        chunks += packetizer.feed(f.events, f.triggers)
+    chunks += packetizer.flush()
+    decoder = PacketDecoder(640, 480)
+    stream = DepthStream(calib, use_triggers=use_triggers, nominal_depth_m=0.7)
+    out = []
+    for i, chunk in enumerate(chunks):
+        ev, tr = decoder.decode(chunk.payload, 'evt3', 640, 480)
+        out += stream.process(ev, tr, token=i)
+    out += stream.flush()
+    results = [o for o in out if o.result is not None]
+    assert len(results) == 2
+    for item, frame in zip(results, frames):
+        assert item.scan.origin_us == int(frame.triggers['t'][0])
+        depth = item.result.depth
+        have = np.isfinite(depth) & gt['lit']
+        err = depth[have] - gt['depth'][have]
+        assert have.sum() > 0.98 * 320 * 240
+        assert np.sqrt(np.mean(err ** 2)) < 0.002
+    sources = [o.scan.origin_source for o in results]
+    assert sources == (['trigger', 'trigger'] if use_triggers else ['gap', 'locked'])

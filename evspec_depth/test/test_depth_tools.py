@@ -1,0 +1,124 @@
+"""Smoke tests of the tools (quick modes): each prints one JSON object as its last line."""
+
+import json
+
+import numpy as np
+import pytest
+
+
+def last_json(capsys):
+    out = capsys.readouterr().out.strip().splitlines()
+    return json.loads(out[-1])
+
+
+@pytest.fixture(scope='module')
+def recording(tmp_path_factory):
+    """Record 2 frames of the plane (RAW + bag) with the driver's rig_sim."""
+    from evspec_driver.tools import rig_sim
+    out = tmp_path_factory.mktemp('rec')
+    assert rig_sim.main(['--scene', 'plane', '--rig', 'portable', '--frames', '2',
+                         '--out', str(out), '--bag', str(out / 'bag'), '--no-progress',
+                         '--roi', '200,150,240,180']) == 0
+    return out
+
+
+@pytest.mark.parametrize('source', ['events.raw', 'bag'])
+def test_depth_offline(recording, tmp_path, capsys, source):
+    from evspec_depth.tools import depth_offline
+    out = tmp_path / 'depth'
+    assert depth_offline.main(['--input', str(recording / source), '--out', str(out)]) == 0
+    payload = last_json(capsys)
+    assert payload['scans'] == 2 and payload['out'] == str(out)
+    depth = np.load(out / 'depth_0001.npy')
+    assert depth.shape == (480, 640) and depth.dtype == np.float32
+    truth = np.load(recording / 'ground_truth.npz')['depth']
+    have = np.isfinite(depth)
+    assert have.sum() > 0.98 * 240 * 180
+    assert np.sqrt(np.mean((depth[have] - truth[have]) ** 2)) < 0.002
+    assert (out / 'depth_0001.png').stat().st_size > 100
+    from evspec_depth.core.io import read_ply
+    assert read_ply(out / 'depth_0001.ply').shape == (have.sum(), 3)
+
+
+def test_depth_offline_refuses_a_calibration_of_another_size(recording, tmp_path, capsys):
+    from evspec_depth.tools import depth_offline
+    from evspec_driver.core import calibration as cal
+    from dataclasses import replace
+    c = cal.load_calibration('portable')
+    small = replace(c, camera=replace(c.camera, width=320, height=240, cx=159.5, cy=119.5))
+    path = cal.save_calibration(small, tmp_path / 'small.yaml')
+    rc = depth_offline.main(['--calib', str(path), '--input', str(recording / 'events.raw'),
+                             '--out', str(tmp_path / 'x')])
+    assert rc == 2 and '320x240' in capsys.readouterr().err
+
+
+def test_depth_eval_quick(tmp_path, capsys):
+    from evspec_depth.tools import depth_eval
+    assert depth_eval.main(['--quick', '--out', str(tmp_path)]) == 0
+    payload = last_json(capsys)
+    rows = payload['scenes']
+    assert [(r['name'], r['distance_m'], r['ambient']) for r in rows] == \
+        [('plane', 0.5, 'low'), ('wire_globe', 0.5, 'low')]
+    keys = ('rmse_cm', 'chamfer_cm', 'rmse_unaligned_cm', 'fill_rate', 'wire_completeness')
+    for r in rows:
+        assert all(k in r and k in r['baseline'] for k in keys)
+        assert r['rmse_cm'] < 0.3 and r['fill_rate'] > 0.95
+    assert rows[1]['wire_completeness'] > 0.8
+    assert rows[1]['wire_completeness'] > rows[1]['baseline']['wire_completeness']
+    assert 'Table I' in (tmp_path / 'depth_eval.md').read_text()
+
+
+def test_depth_bench_quick(capsys):
+    from evspec_depth.tools import depth_bench
+    assert depth_bench.main(['--quick']) == 0
+    payload = last_json(capsys)
+    for key in ('median_ms', 'p95_ms', 'with_decode_median_ms', 'events_per_scan'):
+        assert payload[key] > 0
+    assert payload['events_per_scan'] > 250_000 and payload['fill_rate'] > 0.99
+
+
+def test_depth_calibrate_sim(tmp_path, capsys):
+    from evspec_depth.tools import depth_calibrate
+    from evspec_driver.core.calibration import load_calibration
+    out = tmp_path / 'rig.yaml'
+    assert depth_calibrate.main(['--sim', '--sim-law', '6', '2.5', '--distances', '0.5', '1.0',
+                                 '--powers', '1', '0.25', '--roi', '280', '200', '80', '80',
+                                 '--out', str(out)]) == 0
+    payload = last_json(capsys)
+    assert payload['latency_coeffs'][0] == pytest.approx(2.5, rel=0.08)
+    tm = load_calibration(out).scan.time_map
+    assert tm.latency_coeffs == tuple(payload['latency_coeffs'])
+
+
+def test_depth_report(tmp_path, capsys):
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Header
+
+    from evspec_depth import conversions as conv
+    from evspec_depth.core.geometry import build_geometry
+    from evspec_depth.tools import depth_report
+    from evspec_driver.core.bags import BagWriter
+    from evspec_driver.core.calibration import load_calibration
+    from evspec_driver.core.scenes import make_scene
+    calib = load_calibration('portable')
+    g = build_geometry(calib)
+    truth = make_scene('plane', distance_m=0.9).render(calib).depth
+    noisy = (truth + np.random.default_rng(0).normal(0, 0.002, truth.shape)).astype(np.float32)
+    noisy[:10] = np.nan
+    header = Header(stamp=Time(sec=3), frame_id='evspec_camera_optical_frame')
+    bag = tmp_path / 'bag'
+    with BagWriter(bag) as writer:
+        writer.add_topic('/depth/image', 'sensor_msgs/msg/Image')
+        writer.add_topic('/depth/points', 'sensor_msgs/msg/PointCloud2')
+        writer.write('/depth/image', 3_000_000_000,
+                     serialize_message(conv.depth_image_msg(noisy, header)))
+        writer.write('/depth/points', 3_000_000_000, serialize_message(
+            conv.pointcloud_msg(noisy, g.ray_x, g.ray_y, header)))
+    out = tmp_path / 'report'
+    assert depth_report.main(['--bag', str(bag), '--out', str(out), '--scene', 'plane',
+                              '--distance-m', '0.9']) == 0
+    payload = last_json(capsys)
+    assert payload['rmse_cm'] == pytest.approx(0.2, abs=0.02)
+    assert payload['fill_rate'] == pytest.approx(470 / 480, abs=0.002)
+    assert (out / 'depth.png').is_file() and (out / 'cloud.ply').is_file()
