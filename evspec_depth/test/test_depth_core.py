@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import plane_time_map
+from depth_test_helpers import plane_time_map
 
 from evspec_depth.core import geometry as geo
 from evspec_depth.core import latency_field as lf

@@ -435,7 +435,7 @@ class LayerField:
         return int(np.count_nonzero(np.isfinite(self.latency_us)))
 
 
-def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=6,
+def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
                    backend=None):
     """Latency of each block's second depth layer (:class:`LayerField`).
 
