@@ -6,8 +6,10 @@
    driver_node on the live virtual rig (portable rig, canopy scene), bag_record recording
    ``events``, ``rig_state``, ``camera_info`` and ``projector/camera_info`` into
    ``OUT/demo_bag`` (rosbag2 MCAP), and the depth / spectral / segmentation nodes.
-3. After ``--seconds`` it stops them, reads the bag back and prints a summary: events/s,
-   packets, packets lost (sequence gaps) and the driver's own drop counter.
+3. Once every node reports and events flow (the first start after an install compiles the
+   numba kernels), it lets the rig stream for ``--seconds``, stops the nodes, reads the bag
+   back and prints a summary: events/s, packets, packets lost (sequence gaps) and the
+   driver's own drop counter.
 
 Exits 0 only if every node came up, the bag holds events and nothing was lost. The last
 line of stdout is a JSON summary.
@@ -53,8 +55,13 @@ def _executable(package, name):
     return os.path.join(get_package_prefix(package), 'lib', package, name)
 
 
-def _watch_graph(domain_id, expected, seconds):
-    """Watch /diagnostics for ``seconds``; return node names seen and the driver's values."""
+def _watch_graph(domain_id, expected, seconds, startup_timeout_s=120.0):
+    """Wait until every node reports and the driver streams, then watch ``seconds`` more.
+
+    The first start after an install compiles the numba kernels (several seconds), so the
+    timed window only opens once events flow. Returns (nodes reporting, nodes in the
+    graph, the driver's last diagnostic values).
+    """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -74,9 +81,15 @@ def _watch_graph(domain_id, expected, seconds):
             if name == 'evspec_driver':
                 driver_values.update({v.key: v.value for v in status.values})
 
+    def streaming():
+        return expected <= reporting and int(driver_values.get('published_packets', 0)) > 0
+
     observer.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
-    deadline = time.monotonic() + seconds
+    deadline = time.monotonic() + startup_timeout_s
     try:
+        while time.monotonic() < deadline and not streaming():
+            executor.spin_once(timeout_sec=0.1)
+        deadline = time.monotonic() + seconds
         while time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
         in_graph = set(observer.get_node_names())
@@ -158,7 +171,7 @@ def main(argv=None):
     print(f'running the virtual rig live for {args.seconds:g} s (scene {args.scene}) ...',
           flush=True)
     expected = {'evspec_' + package.split('_', 1)[1] for package in NODES}
-    reporting, in_graph, driver = _watch_graph(args.domain_id, expected, args.seconds + 3.0)
+    reporting, in_graph, driver = _watch_graph(args.domain_id, expected, args.seconds)
     codes = _stop(processes)
     failures = {name: process.stderr.read().decode(errors='replace').strip()[-500:]
                 for name, process in processes.items() if codes[name] != 0}
