@@ -25,6 +25,8 @@ setup(
     entry_points={
         'console_scripts': [
             'spectral_node = evspec_spectral.spectral_node:main',
+            'spectral_eval = evspec_spectral.tools.spectral_eval:main',
+            'spectral_report = evspec_spectral.tools.spectral_report:main',
         ],
     },
 )

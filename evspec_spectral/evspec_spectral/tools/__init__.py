@@ -1,0 +1,1 @@
+"""Command-line tools of evspec_spectral (installed as console scripts)."""

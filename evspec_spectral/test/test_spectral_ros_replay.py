@@ -1,0 +1,100 @@
+"""Replay: a recorded sweep (rig_state + EVT 3.0 events, no service calls) becomes a cube."""
+
+import uuid
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from evspec_driver.conversions import rig_state_msg, set_packet_bytes
+from evspec_driver.core import calibration as cal
+from evspec_driver.core import scenes
+from evspec_driver.core.event_sources import PROJECTOR_FLASH, PROJECTOR_SCAN, RigSnapshot
+from evspec_driver.core.virtual_rig import VirtualRig
+from evspec_driver.ros_utils import events_qos, latched_qos
+from evspec_msgs.msg import EventPacket, MultispectralCube, RigState
+from evspec_spectral.core import evaluation, program, rig_runner
+from evspec_spectral.core.assembly import SweepAssembler
+from evspec_spectral.core.replay import ReplaySweepTracker
+
+ROI = (300, 220, 40, 30)
+MODES = {'OFF': 0, 'SCAN': PROJECTOR_SCAN, 'FLASH': PROJECTOR_FLASH}
+
+
+def record_sweep(steps=4, flashes=1):
+    """Run a bias_pr sweep on the virtual rig as the driver would: [(snapshot, [frames])]."""
+    calib = cal.load_calibration('portable')
+    rig = VirtualRig(scenes.make_scene('plane', distance_m=0.6), calib, seed=4, roi=ROI)
+    goal = evaluation.make_goal(calib, 'bias_pr', steps, flashes, 0, rig.biases)
+    asm = SweepAssembler(rig.width, rig.height, 16667)
+    prog = program.SweepProgram(goal, asm, rig.biases)
+    segments = []
+
+    def change(action):
+        rig_runner._apply(rig, action, None)
+        state = rig._state_at(rig.time_us + 1)
+        biases, projector = state
+        snapshot = RigSnapshot(effective_time_us=rig.time_us, biases=dict(biases),
+                               projector_mode=MODES[projector.mode],
+                               band_name=projector.band or '', power=float(projector.power))
+        segments.append((snapshot, []))
+
+    for action in prog.actions():
+        if isinstance(action, program.Collect):
+            segments[-1][1].extend(rig.frame() for _ in range(action.flashes))
+        else:
+            change(action)
+    change(program.SetProjector('SCAN', None, 1.0))
+    segments[-1][1].extend(rig.frame() for _ in range(2))
+    return goal, segments
+
+
+def test_tracker_rebuilds_the_goal_from_states_alone():
+    goal, segments = record_sweep()
+    tracker = ReplaySweepTracker(640, 480, 16667)
+    for snapshot, frames in segments:
+        tracker.on_state(snapshot)
+        for frame in frames:
+            tracker.add(frame.events, frame.triggers)
+    done = tracker.ready()
+    assert len(done) == 1
+    replayed, merged = done[0].goal()
+    assert replayed.bands == ('R', 'G', 'B') and replayed.sweep_bias == 'bias_pr'
+    assert sorted(replayed.levels) == sorted(goal.levels)
+    assert all(s.flashes == 1 for s in merged.steps.values())
+
+
+def test_replay_mode_publishes_a_cube_without_calling_the_driver(ros):
+    from evspec_spectral.spectral_node import SpectralNode
+    goal, segments = record_sweep()
+    namespace = f'/spectral_replay_{uuid.uuid4().hex[:8]}'     # domains may be shared
+    spectral = ros.add(SpectralNode(context=ros.context, namespace=namespace,
+                                    parameter_overrides=[Parameter('mode', value='replay'),
+                                                         Parameter('replay_idle_s', value=5.0)]))
+    player = ros.add(Node('replay_player', context=ros.context, namespace=namespace))
+    states = player.create_publisher(RigState, 'rig_state', latched_qos(16))
+    packets = player.create_publisher(EventPacket, 'events', events_qos(100))
+    cubes = []
+    player.create_subscription(MultispectralCube, 'spectral/cube', cubes.append, 5)
+    assert ros.spin_until(lambda: packets.get_subscription_count() > 0 and
+                          states.get_subscription_count() > 0, 5.0)
+    stamp = player.get_clock().now().to_msg()
+    seq = 0
+    for snapshot, frames in segments:
+        states.publish(rig_state_msg(snapshot, stamp, 'evspec_camera_optical_frame'))
+        ros.spin_for(0.01)
+        for frame in frames:
+            msg = EventPacket(height=480, width=640, seq=seq, encoding='evt3')
+            msg.header.frame_id = 'evspec_camera_optical_frame'
+            set_packet_bytes(msg, frame.evt3)
+            packets.publish(msg)
+            seq += 1
+            ros.spin_for(0.01)
+    assert ros.spin_until(lambda: cubes, 10.0), spectral.counters
+    cube = cubes[-1]
+    assert list(cube.band_names) == ['R', 'G', 'B'] and cube.sweep_bias == 'bias_pr'
+    values = np.frombuffer(cube.reflectance, np.float32).reshape(3, 480, 640)
+    x0, y0, w, h = ROI
+    assert np.isfinite(values[:, y0 + 2:y0 + h - 2, x0 + 2:x0 + w - 2]).mean() > 0.9
+    assert np.isnan(values[:, 0, 0]).all()                       # outside the ROI: none
+    assert spectral.counters['replay_sweeps'] == 1 and spectral.counters['sweeps_ok'] == 0
