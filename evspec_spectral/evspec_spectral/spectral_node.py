@@ -123,6 +123,7 @@ class SpectralNode(Node):
         self._goal_reserved = False
         self.frame_id = self.config.frame_id
         self.counters = {'packets': 0, 'events': 0, 'bad_packets': 0, 'skipped_packets': 0,
+                         'lost_packets': 0,
                          'sweeps_ok': 0, 'sweeps_failed': 0, 'cubes': 0, 'replay_sweeps': 0,
                          'replay_failed': 0}
         self.last_result = ''
@@ -130,12 +131,15 @@ class SpectralNode(Node):
         self._decoder = None
         self._time_offset_us = None
         self._last_decoded_us = None
+        self._last_seq = None
 
         self._cube_pub = self.create_publisher(MultispectralCube, 'spectral/cube',
                                                reliable_qos(2))
         self._rgb_pub = self.create_publisher(Image, 'spectral/rgb', reliable_qos(2))
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(100))
+        # deep queue: a cube being built or a slow turn must not cost packets (each lost
+        # packet spoils a flash); 1 ms packets → half a second of stream
+        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(500))
         self.create_subscription(RigState, 'rig_state', self._on_rig_state, latched_qos(16))
         self.tracker = None
         if self.config.mode == 'replay':
@@ -326,12 +330,22 @@ class SpectralNode(Node):
             decoder = Evt3Decoder(width=self.width, height=self.height) if kind == 'evt3' \
                 else Evt2Decoder(width=self.width, height=self.height)
             self._decoder = (kind, decoder)
-        events, triggers = self._decoder[1].decode(words)
-        return events, triggers
+        try:
+            return self._decoder[1].decode(words)
+        except Exception as error:   # decoders count bad words; never kill the node
+            self.counters['bad_packets'] += 1
+            self.get_logger().warning(f'cannot decode packet: {error}',
+                                      throttle_duration_sec=5.0)
+            self._decoder = None
+            return None
 
     def _on_events(self, msg):
         with self._lock:
             self.last_packet_time = time.monotonic()
+            gap = self._last_seq is not None and msg.seq > self._last_seq + 1
+            if gap:
+                self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
+            self._last_seq = int(msg.seq)
             if msg.header.frame_id:
                 self.frame_id = msg.header.frame_id
             run = self.run
@@ -344,13 +358,19 @@ class SpectralNode(Node):
             events, triggers = decoded
             self.counters['packets'] += 1
             self.counters['events'] += int(events.size)
-            if self.tracker is not None:
-                self.tracker.add(events, triggers)
-                return
-            events, triggers = self._unwrap(events, triggers, run.reference_time_us)
-            if events is None:
-                return
-            run.on_events(events, triggers, self._last_decoded_us)
+            try:
+                if self.tracker is not None:
+                    self.tracker.add(events, triggers, gap)
+                    return
+                events, triggers = self._unwrap(events, triggers, run.reference_time_us)
+                if events is not None:
+                    run.on_events(events, triggers, self._last_decoded_us, gap)
+            except Exception as error:   # a bug here must stop the sweep, not the node
+                self.get_logger().error(f'event assembly failed: {error!r}',
+                                        throttle_duration_sec=5.0)
+                if run is not None:
+                    run.abort('INTERNAL_ERROR', f'event assembly failed: '
+                              f'{type(error).__name__}: {error}')
 
     def _unwrap(self, events, triggers, reference_us):
         """Put a live run's decoder times (counted from the run's start) on the driver clock.
@@ -523,6 +543,7 @@ class _Pending:
         self.deadline = deadline
         self.action = action
         self.restoring = restoring
+        self.retry_at = None
 
 
 class SweepRun:
@@ -632,7 +653,11 @@ class SweepRun:
         """Call the driver for ``action``; before its service is matched, wait (watchdog).
 
         A request sent before discovery has matched the service can be lost, so the call
-        waits until ``service_is_ready()`` — inside the same ``driver_timeout_s``.
+        waits until ``service_is_ready()``; an answer lost the same way (the reply path is
+        matched separately) is covered by sending the same request once more after a
+        quarter of ``driver_timeout_s`` — the first answer wins. Both are idempotent (same
+        value), and a flash the rig takes at the new level before the answer that counts
+        lands in a step that already has its flashes, so it is discarded.
         """
         pending = _Pending(None, time.monotonic() + self.config.driver_timeout_s, action,
                            restoring)
@@ -653,16 +678,19 @@ class SweepRun:
             request = SetProjector.Request(mode=PROJECTOR_MODES[action.mode],
                                            band_name=action.band or '', wavelength_nm=0.0,
                                            power=float(action.power))
-        pending.future = client.call_async(request)
-        pending.future.add_done_callback(lambda f, p=pending: self._on_response(p))
+        future = client.call_async(request)
+        if pending.future is None:
+            pending.retry_at = time.monotonic() + min(0.5, 0.25 * self.config.driver_timeout_s)
+        pending.future = future
+        future.add_done_callback(lambda f, p=pending: self._on_response(p, f))
 
-    def _on_response(self, pending):
+    def _on_response(self, pending, future):
         with self.node._lock:
             if self.pending is not pending:
-                return       # answered after a timeout or a cancel: ignored
+                return       # answered after a timeout, a cancel or an earlier reply
             self.pending = None
             try:
-                response = pending.future.result()
+                response = future.result()
             except Exception as error:
                 response = None
                 problem = f'{type(error).__name__}: {error}'
@@ -694,10 +722,12 @@ class SweepRun:
                 return
             self._advance()
 
-    def on_events(self, events, triggers, sensor_time_us):
-        """Take decoded events (driver clock) while the sweep runs."""
+    def on_events(self, events, triggers, sensor_time_us, gap=False):
+        """Take decoded events (driver clock) while the sweep runs; ``gap``: packets lost."""
         if self.assembler is None:
             return
+        if gap:
+            self.assembler.mark_gap()
         self.assembler.add(events, triggers)
         if sensor_time_us is not None:
             self.assembler.flush(sensor_time_us)
@@ -735,6 +765,11 @@ class SweepRun:
         pending = self.pending
         if pending is not None and pending.future is None and now <= pending.deadline:
             self._call(pending)
+            return
+        if pending is not None and pending.retry_at is not None and now >= pending.retry_at \
+                and now <= pending.deadline:
+            pending.retry_at = None
+            self._call(pending)              # same request once more (lost reply)
             return
         if pending is not None and now > pending.deadline:
             self.pending = None

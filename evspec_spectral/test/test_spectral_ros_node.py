@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from rclpy.action import ActionClient
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.task import Future
@@ -43,21 +43,34 @@ def _namespace():
 
 @pytest.fixture
 def mt_ros(ros):
-    """Run the ``ros`` context on a MultiThreadedExecutor; join its worker threads after.
+    """Give the ``ros`` context a namespace of its own; nodes under test spin alone.
 
-    (rclpy's MultiThreadedExecutor.shutdown leaves its thread pool alive; a later fork —
-    flake8's process pool — must not inherit running threads.)
+    Each node under test gets an executor and thread of its own (:func:`_alone`), as it
+    would in its own process: a driver callback waiting for its simulator, or a fake's
+    hanging request, then delays nobody else, and a 1 kHz packet stream is not throttled
+    by the test's spin loop. The test's client stays on ``ros.executor``.
     """
-    ros.executor.shutdown(timeout_sec=0.5)
-    executor = MultiThreadedExecutor(num_threads=4, context=ros.context)
-    ros.executor = executor
     ros.namespace = _namespace()
     ros.cleanups = []
     yield ros
-    for cleanup in ros.cleanups:
+    for cleanup in reversed(ros.cleanups):
         cleanup()
-    ros.close()
-    executor._executor.shutdown(wait=True)
+
+
+def _alone(ros, node):
+    """Spin ``node`` in its own SingleThreadedExecutor thread until the test ends."""
+    executor = SingleThreadedExecutor(context=ros.context)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+
+    def stop():
+        executor.shutdown(timeout_sec=1.0)
+        thread.join(2.0)
+        node.destroy_node()
+
+    ros.cleanups.append(stop)
+    return node
 
 
 class Client:
@@ -181,8 +194,8 @@ class FakeDriver(Node):
 def _spectral(ros, **params):
     from evspec_spectral.spectral_node import SpectralNode
     overrides = [Parameter(k, value=v) for k, v in params.items()]
-    return ros.add(SpectralNode(context=ros.context, namespace=ros.namespace,
-                                parameter_overrides=overrides))
+    return _alone(ros, SpectralNode(context=ros.context, namespace=ros.namespace,
+                                    parameter_overrides=overrides))
 
 
 def _restored(fake):
@@ -195,7 +208,7 @@ def _restored(fake):
 def live(mt_ros):
     from evspec_driver.driver_node import DriverNode
     ros = mt_ros
-    driver = ros.add(DriverNode(
+    driver = _alone(ros, DriverNode(
         context=ros.context, namespace=ros.namespace,
         parameter_overrides=[Parameter('scene', value='plane'),
                              Parameter('scene_distance_m', value=0.6)]))
@@ -219,8 +232,8 @@ def test_sweep_gives_feedback_cube_and_rgb_and_restores_the_rig(live):
     assert list(cube.band_names) == ['R', 'G', 'B'] and (cube.height, cube.width) == (480, 640)
     assert cube.sweep_bias == 'bias_pr' and cube.method == 0 and cube.reference == 'band_max'
     values = np.frombuffer(cube.reflectance, np.float32).reshape(3, 480, 640)
-    # best-effort packets may be lost under load (one flash per level): most pixels, not all
-    assert np.isfinite(values).mean() > 0.2 and cube.capture_duration_s > 0
+    assert np.isfinite(values).mean() > 0.9 and cube.capture_duration_s > 0
+    assert spectral.counters['lost_packets'] == 0
     assert (image.encoding, image.width, image.height) == ('rgb8', 640, 480)
     assert result.cube_stamp == cube.header.stamp
     assert driver.biases == DEFAULT_BIASES and driver.state.projector_mode == PROJECTOR_SCAN
@@ -229,20 +242,7 @@ def test_sweep_gives_feedback_cube_and_rgb_and_restores_the_rig(live):
 # --- against the fake driver ---------------------------------------------------------------
 
 def _fake_setup(ros, **fake_kw):
-    # the fake spins in an executor of its own: a request it leaves hanging must not take
-    # turns from the nodes under test
-    fake = FakeDriver(ros.context, ros.namespace, **fake_kw)
-    executor = SingleThreadedExecutor(context=ros.context)
-    executor.add_node(fake)
-    thread = threading.Thread(target=executor.spin, daemon=True)
-    thread.start()
-
-    def stop():
-        executor.shutdown(timeout_sec=1.0)
-        thread.join(2.0)
-        fake.destroy_node()
-
-    ros.cleanups.append(stop)
+    fake = _alone(ros, FakeDriver(ros.context, ros.namespace, **fake_kw))
     spectral = _spectral(ros, driver_timeout_s=1.0, step_timeout_s=1.0)
     client = Client(ros)
     assert ros.spin_until(lambda: spectral.rig_state is not None, 5.0)

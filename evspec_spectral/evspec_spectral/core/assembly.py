@@ -16,7 +16,9 @@ Per step and pixel the assembler keeps how many usable flashes held at least one
 comes back adds flashes to it).
 
 Without triggers (a camera whose trigger input is not wired) set ``flash_timing='period'``:
-flashes are then assumed to start at the effective time + k · period.
+flashes are then assumed to start at the effective time + k · period. A flash during which
+packets were lost (:meth:`SweepAssembler.mark_gap`, from the packets' sequence numbers) is
+discarded too: a missing packet would read as pixels that did not fire.
 
 Pure numpy, no ROS. Events must be fed in time order (as the camera emits them).
 """
@@ -70,6 +72,7 @@ class _Flash:
     start_us: int
     pixels: list = field(default_factory=list)
     events: int = 0
+    damaged: bool = False
 
 
 class SweepAssembler:
@@ -94,7 +97,7 @@ class SweepAssembler:
         self.steps = {}
         self.counters = {'events': 0, 'on_events': 0, 'triggers': 0, 'flashes_used': 0,
                          'flashes_settling': 0, 'flashes_straddling': 0,
-                         'flashes_outside': 0, 'flashes_surplus': 0,
+                         'flashes_outside': 0, 'flashes_surplus': 0, 'flashes_damaged': 0,
                          'events_outside_flashes': 0,
                          'out_of_bounds': 0}
         self.sensor_time_us = -1
@@ -164,6 +167,15 @@ class SweepAssembler:
             begin = cut
         self._add_to_flash(times[begin:], pixel[begin:])
 
+    def mark_gap(self):
+        """Say that packets were lost before the next ones: the open flash is incomplete.
+
+        Its events (and perhaps the trigger of the next flash) are missing, so it is not
+        used (``flashes_damaged``); the step waits for an intact flash instead.
+        """
+        if self._flash is not None:
+            self._flash.damaged = True
+
     def _flash_starts(self, triggers, events):
         if self.flash_timing == 'trigger':
             if triggers is None or not triggers.size:
@@ -224,6 +236,9 @@ class SweepAssembler:
         segment = self._segment_at(flash.start_us)
         if segment is None or segment.key is None:
             self.counters['flashes_outside'] += 1
+            return
+        if flash.damaged:
+            self.counters['flashes_damaged'] += 1
             return
         if flash.start_us < segment.start_us + self.settle_time_us:
             self.counters['flashes_settling'] += 1

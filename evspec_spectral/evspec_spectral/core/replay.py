@@ -131,9 +131,14 @@ class ReplaySweepTracker:
         sweep.end_us = int(t)
         self.finished.append(sweep)
 
-    def add(self, events, triggers=None):
-        """Feed decoded events and triggers to every sweep still collecting."""
+    def add(self, events, triggers=None, gap=False):
+        """Feed decoded events and triggers to every sweep still collecting.
+
+        ``gap``: packets were lost just before these (see ``SweepAssembler.mark_gap``).
+        """
         for sweep in self.finished + ([self.current] if self.current else []):
+            if gap:
+                sweep.assembler.mark_gap()
             sweep.assembler.add(events, triggers)
 
     def ready(self, force=False):
