@@ -79,10 +79,21 @@ D213 dropped), as PEP 257 itself recommends."""
 
 
 def flake8_errors(package_dir):
-    """Run flake8 with ament's configuration over ``package_dir``; return the error lines."""
-    from ament_flake8.main import main_with_errors
-    rc, errors = main_with_errors(argv=[str(package_dir)])
-    return errors if rc else []
+    """Run flake8 with ament's configuration over ``package_dir``; return the error lines.
+
+    Runs in a fresh interpreter: flake8 forks a process pool, and forking a test process
+    that already runs rclpy / DDS threads can deadlock.
+    """
+    import re
+    import subprocess
+    import sys
+    result = subprocess.run([sys.executable, '-m', 'ament_flake8.main', str(package_dir)],
+                            capture_output=True, text=True, timeout=240)
+    if result.returncode == 0:
+        return []
+    errors = [line for line in result.stdout.splitlines()
+              if re.match(r'^\S+\.py:\d+:\d+: ', line)]
+    return errors or [result.stdout[-2000:] + result.stderr[-2000:]]
 
 
 def pep257_errors(package_dir):
