@@ -88,3 +88,31 @@ def test_a_step_without_flashes_is_no_events(portable):
     with pytest.raises(sweep.SweepError) as error:
         rig_runner.run_sweep(rig, goal)
     assert error.value.code == 'NO_EVENTS' and 'no usable flash' in str(error.value)
+
+
+def test_rgb_from_rig_orders_the_chart_primaries_and_restores_the_rig():
+    """The rig-level entry point: red patch reddest, blue patch bluest, rig left as found."""
+    from evspec_spectral.core import rgb_from_rig
+    calib = cal.load_calibration('portable')
+    chart_scene = scenes.make_scene('color_chart', distance_m=0.6)
+    rig = VirtualRig(chart_scene, calib, seed=3, encode=False, roi=evaluation.CHART_ROI)
+    before = (dict(rig.biases), rig.projector)
+    rgb = rgb_from_rig(rig, sweep={'steps': 12, 'flashes': 1})
+    assert rgb.shape == (rig.height, rig.width, 3) and rgb.dtype == np.uint8
+    assert (dict(rig.biases), rig.projector) == before
+    render = chart_scene.render(calib)
+    masks = chart.patch_masks(render)
+    patch = [rgb[masks[i]].astype(float).mean(axis=0) for i in range(24)]
+    red, green, blue = patch[14], patch[13], patch[12]        # ColorChecker 15 / 14 / 13
+    assert red[0] > red[1] + 40 and red[0] > red[2] + 40
+    assert green[1] > green[0] and green[1] > green[2]
+    assert blue[2] > blue[0] + 20 and blue[2] > blue[1]
+
+
+def test_rgb_from_rig_refuses_a_rig_without_visible_bands():
+    from evspec_spectral.core import rgb_from_rig
+    calib = cal.load_calibration('lab')
+    rig = VirtualRig(scenes.make_scene('plane', distance_m=0.6), calib, seed=3, encode=False,
+                     roi=(300, 220, 16, 16))
+    with pytest.raises(sweep.SweepError, match='no red, green and blue'):
+        rgb_from_rig(rig)
