@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 help:
 	@echo "make setup      venv (ROS 2 Jazzy wheels + numpy/OpenCV/Open3D/rosbags/mcap/pytest) + colcon build"
 	@echo "make test       setup if needed, build, run every test (what CI runs)"
-	@echo "make demo       the main job on the virtual rig (see README)"
+	@echo "make demo       the whole job: bags/ Masoala sample through all four nodes -> out/ (LIVE=1: live virtual rig)"
 	@echo "make check-dds  capture non-loopback traffic while nodes talk; fail on any DDS packet"
 	@echo "make lint       flake8 (ament config) + pep257 over the Python packages"
 
@@ -25,8 +25,9 @@ test: setup
 lint: setup
 	@$(ENV) && scripts/run_tests.sh -k "flake8 or pep257"
 
+# LIVE=1: the canopy phase on the live virtual rig instead of the bags/ sample recording.
 demo: setup
-	@$(ENV) && python -m evspec_driver.tools.demo
+	@$(ENV) && python -P -m evspec_segmentation.tools.demo $(if $(filter 1 yes true,$(LIVE)),--live) $(DEMO_ARGS)
 
 check-dds: setup
 	@$(ENV) && python -m pytest -q -p no:cacheprovider evspec_driver/test/test_dds_loopback.py -rs

@@ -30,6 +30,7 @@ setup(
             'segmentation_node = evspec_segmentation.segmentation_node:main',
             'seg_train = evspec_segmentation.tools.seg_train:main',
             'seg_eval = evspec_segmentation.tools.seg_eval:main',
+            'demo = evspec_segmentation.tools.demo:main',
         ],
     },
 )
