@@ -20,3 +20,4 @@ evspec_spectral:
     replay_idle_s: 1.0
     rgb_exposure: 1.0
     frame_id: evspec_camera_optical_frame
+    event_camera_topic: event_camera/events   # event_camera_msgs/EventPacket (metavision_driver), when installed; '' = off

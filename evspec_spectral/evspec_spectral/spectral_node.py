@@ -48,6 +48,11 @@ from evspec_spectral.core.chart import rgb_band_indices
 from evspec_spectral.core.colour_correction import CalibrationFileError, ColourCalibration
 from evspec_spectral.core.cube import build_cube, srgb8
 from evspec_spectral.core.normalise import ReferenceError, ReferenceMap
+
+try:  # the ROS event-camera ecosystem's packet (metavision_driver); optional
+    from event_camera_msgs.msg import EventPacket as EcosystemEventPacket
+except ImportError:  # pragma: no cover - depends on the installation
+    EcosystemEventPacket = None
 from evspec_spectral.core.program import Collect, SetBias as SetBiasAction
 from evspec_spectral.core.program import SweepProgram, restore_actions
 from evspec_spectral.core.replay import ReplaySweepTracker
@@ -89,6 +94,7 @@ class SpectralConfig:
     replay_idle_s: float
     rgb_exposure: float
     frame_id: str
+    event_camera_topic: str
 
 
 def parse_biases(text):
@@ -140,6 +146,9 @@ class SpectralNode(Node):
         # deep queue: a cube being built or a slow turn must not cost packets (each lost
         # packet spoils a flash); 1 ms packets → half a second of stream
         self.create_subscription(EventPacket, 'events', self._on_events, events_qos(500))
+        if EcosystemEventPacket is not None and self.config.event_camera_topic:
+            self.create_subscription(EcosystemEventPacket, self.config.event_camera_topic,
+                                     self._on_events, events_qos(500))
         self.create_subscription(RigState, 'rig_state', self._on_rig_state, latched_qos(16))
         self.tracker = None
         if self.config.mode == 'replay':
@@ -222,6 +231,10 @@ class SpectralNode(Node):
             frame_id=declare_str(self, 'frame_id', 'evspec_camera_optical_frame',
                                  'frame of the outputs until an event packet names one',
                                  read_only=True),
+            event_camera_topic=declare_str(self, 'event_camera_topic', 'event_camera/events',
+                                           'event_camera_msgs/EventPacket topic (used when '
+                                           'that package is importable); empty = off',
+                                           read_only=True),
         )
         self._check_config(config)
         return config
