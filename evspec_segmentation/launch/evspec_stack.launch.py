@@ -1,9 +1,10 @@
 """Launch the whole evspec stack: driver -> depth -> spectral -> segmentation.
 
 Virtual rig: ``ros2 launch evspec_segmentation evspec_stack.launch.py``.
-Bag replay: add ``backend:=bag input_path:=<bag> use_sim_time:=true``.
-A real camera: ``with_driver:=false`` and run metavision_driver in the same namespace;
-depth and spectral subscribe to its event_camera_msgs/EventPacket on ``events``.
+Bag replay of a recorded sweep: add ``backend:=bag input_path:=<bag> spectral_mode:=replay``.
+A real camera: ``with_driver:=false`` and run metavision_driver (node name ``event_camera``)
+in the same namespace; depth and spectral subscribe to its event_camera_msgs/EventPacket on
+``event_camera/events``.
 
 All topics are relative, so ``namespace:=/drone1/evspec`` moves the whole rig.
 """
@@ -21,7 +22,9 @@ ARGUMENTS = {
     'input_path': ('', 'raw: RAW/DAT file; bag: bag folder'),
     'calibration': ('portable', 'rig calibration: portable, lab or a YAML path'),
     'scene': ('canopy', 'sim: virtual-rig scene'),
-    'use_sim_time': ('false', 'follow /clock (bag replay)'),
+    'spectral_mode': ('live', 'spectral_node: live (sweep action) or replay (recorded sweeps)'),
+    'sync_tolerance_s': ('0.5', 'segmentation: max stamp difference of a colour/depth pair'),
+    'use_sim_time': ('false', 'follow /clock'),
 }
 
 
@@ -42,7 +45,9 @@ def generate_launch_description():
         Node(package='evspec_depth', executable='depth_node', namespace=namespace,
              output='screen', parameters=[common, {'calibration': config['calibration']}]),
         Node(package='evspec_spectral', executable='spectral_node', namespace=namespace,
-             output='screen', parameters=[common, {'calibration': config['calibration']}]),
+             output='screen', parameters=[common, {'calibration': config['calibration'],
+                                                   'mode': config['spectral_mode']}]),
         Node(package='evspec_segmentation', executable='segmentation_node',
-             namespace=namespace, output='screen', parameters=[common]),
+             namespace=namespace, output='screen',
+             parameters=[common, {'sync_tolerance_s': config['sync_tolerance_s']}]),
     ])
