@@ -1,4 +1,6 @@
-"""demo: the main job of the stack, as far as it is built (``make demo``).
+"""demo: the driver's part of the job — the live virtual rig recorded without loss.
+
+(``make demo`` runs the whole job: ``evspec_segmentation``'s ``demo``.)
 
 1. Prints what is installed (ROS 2 wheels, the scientific stack, and every package's
    executables as ``ros2 run`` resolves them).
@@ -133,7 +135,7 @@ def _stop(processes):
 
 
 def main(argv=None):
-    """Entry point of ``make demo`` / ``ros2 run evspec_driver demo``."""
+    """Entry point of ``ros2 run evspec_driver demo``."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--seconds', type=float, default=5.0, help='live run length [s]')
     parser.add_argument('--out', default='out', help='output folder')
