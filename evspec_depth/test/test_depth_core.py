@@ -139,6 +139,48 @@ def test_backends_agree_on_a_rig_scan(calib, plane_frames):
     assert np.mean(np.abs(a.depth[both] - b.depth[both]) < 1e-4) > 0.998
 
 
+def _noisy_ramp_lines(seed):
+    """Integer lines of a tilted plane with off-by-one decodes, holes, jumps and outliers."""
+    rng = np.random.default_rng(seed)
+    rows = np.arange(480, dtype=np.float64)[:, None]
+    true = 40.0 + 1.13 * rows + np.linspace(0, 0.7, 640)[None, :]
+    line = np.rint(true).astype(np.int32)
+    off = rng.random(line.shape) < 0.01
+    line[off] += rng.choice([-2, -1, 1, 2], off.sum())
+    line[rng.random(line.shape) < 0.02] = -1
+    line[rng.random(line.shape) < 0.002] = rng.integers(0, 720, 1)   # background events
+    line[200:203, 100:300] += 40                                      # a short second layer
+    return line
+
+
+@pytest.mark.parametrize('refine', [True, False])
+def test_fused_refine_and_finish_agrees_with_the_numpy_stages(calib, refine):
+    """The numba fused kernel vs numpy refine_lines + support filter + triangulation."""
+    config = DepthConfig(refine=refine, refine_half_window=5)
+    fused = DepthEstimator(calib, config.with_changes(backend='numba'))
+    staged = DepthEstimator(calib, config.with_changes(backend='numpy'))
+    for seed in range(2):
+        line = _noisy_ramp_lines(seed)
+        got_line, got_depth, got_rejected, got_valid = fused.refine_finish(line, 1)
+        fit = ln.refine_lines(line, 5, 3, 0.75, 'numpy') if refine else None
+        want_line, want_depth, want_rejected = staged.finalize(line, fit, 1)
+        assert got_rejected == want_rejected > 0
+        assert got_valid == np.count_nonzero(np.isfinite(got_depth))
+        np.testing.assert_array_equal(np.isfinite(got_depth), np.isfinite(want_depth))
+        have = np.isfinite(got_depth)
+        np.testing.assert_allclose(got_line[have], want_line[have], atol=1e-4)
+        np.testing.assert_allclose(got_depth[have], want_depth[have], rtol=1e-5)
+        # bit for bit the staged numba kernels (refine_columns, support_count, finalize)
+        fit = ln.refine_lines(line, 5, 3, 0.75, 'numba') if refine else None
+        old_line, old_depth, old_rejected = fused.finalize(line, fit, 1)
+        np.testing.assert_array_equal(got_line, old_line)
+        np.testing.assert_array_equal(got_depth, old_depth)
+        if refine:     # off-by-one decodes are refitted without themselves
+            true = 40.0 + 1.13 * np.arange(480)[:, None] + np.linspace(0, 0.7, 640)
+            err = np.abs(got_line - true)[5:-5][have[5:-5] & (line[5:-5] >= 0)]
+            assert np.percentile(err, 99) < 0.5 and np.median(err) < 0.06
+
+
 def test_rig_scan_depth_matches_the_ground_truth(calib, estimator, plane_frames):
     frames, gt = plane_frames
     f = frames[1]

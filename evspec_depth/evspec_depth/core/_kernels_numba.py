@@ -573,3 +573,352 @@ def finalize(line_int, fit, support, min_support, analytic, line_centre, line_fo
             out_line[v, u] = ln if keep else np.nan
             out_depth[v, u] = z if keep else np.nan
     return dropped
+
+
+# --- fast path of the depth-speed work: first-time map, counted decode, fused finish -------
+
+@_jit
+def time_map_first(t, x, y, p, origin_us, window_us, width, height, out_time):
+    """Earliest ON event time per pixel [µs since ``origin_us``]; no per-pixel counts.
+
+    ``out_time`` (H·W) float32 is overwritten (NaN = no ON event). One branch-light pass:
+    a pixel's slot is written when it is NaN or later than the event (``not cur <= rel``).
+    Returns ``(used, out_of_bounds, outside_window, pixels_with_events)``.
+    """
+    out_time[:] = np.nan
+    used = 0
+    oob = 0
+    outside = 0
+    pixels = 0
+    window = np.uint64(math.ceil(window_us))
+    w = np.uint64(width)
+    h = np.uint64(height)
+    for i in range(t.size):
+        if p[i] == 0:
+            continue
+        xi = np.uint64(x[i])
+        yi = np.uint64(y[i])
+        if xi >= w or yi >= h:
+            oob += 1
+            continue
+        dt = t[i] - origin_us
+        if np.uint64(dt) >= window:        # negative dt wraps to a huge unsigned value
+            outside += 1
+            continue
+        rel = np.float32(dt)
+        j = yi * w + xi
+        cur = out_time[j]
+        if not cur <= rel:
+            if cur != cur:
+                pixels += 1
+            out_time[j] = rel
+        used += 1
+    return used, oob, outside, pixels
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _pass_line(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_period):
+    """Nearest pass as :func:`_nearest_pass`, branch free: (line as float, residual [µs])."""
+    ke = 2.0 * math.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
+    ko = 2.0 * math.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
+                          + 0.5) + 1.0
+    re = tc - (scan_start_us + ke * line_period_us + phase_even)
+    ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
+    even = abs(re) <= abs(ro)
+    return (ke if even else ko), (re if even else ro)
+
+
+@_jit
+def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff,
+                       phase_even, phase_odd, scan_start_us, line_period_us, lines,
+                       line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_norm2,
+                       ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
+                       out_depth):
+    """:func:`decode_lines` in two vectorisable loops per row (same arithmetic, float64).
+
+    Loop 1 writes each pixel's latency (block latency corrected for the pixel's distance
+    when ``inverse_reflectance`` is not empty) into the row scratch ``pixel_latency``
+    (W,) float64; loop 2 decodes with it. In one loop the per-pixel correction reads 9
+    arrays and writes 3, more runtime alias checks than LLVM vectorises (2.6× slower).
+    """
+    height, width = tmap.shape
+    correct = inverse_reflectance.size > 0
+    period = line_period_us
+    inv_period = 1.0 / period
+    inv_focal = 1.0 / line_focal
+    top = lines - 1.0
+    for v in range(height):
+        if correct:
+            for u in range(width):
+                tv = np.float64(tmap[v, u])
+                k, r = _pass_line(tv - latency[v, u], np.float64(phase_even[v, u]),
+                                  np.float64(phase_odd[v, u]), scan_start_us, period,
+                                  inv_period)
+                z = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                   alpha, beta)
+                d2 = z * z * ray_norm2[v, u] - 2.0 * z * ray_dot_centre[v, u] + centre_norm2
+                lat = law_offset + law_coeff * d2 * inverse_reflectance[v, u]
+                pixel_latency[u] = lat if z > 0.0 else np.float64(latency[v, u])
+        else:
+            for u in range(width):
+                pixel_latency[u] = latency[v, u]
+        for u in range(width):
+            tv = np.float64(tmap[v, u])
+            k, r = _pass_line(tv - pixel_latency[u], np.float64(phase_even[v, u]),
+                              np.float64(phase_odd[v, u]), scan_start_us, period, inv_period)
+            zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal, alpha,
+                                beta)
+            ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+            out_line[v, u] = np.int32(k) if ok else -1
+            out_resid[v, u] = r if ok else np.nan
+            out_depth[v, u] = zk if ok else np.nan
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, ray_a, ray_b,
+                      ray_x, ray_y, plane_normal, plane_offset, steps, lines_max):
+    """Depth [m] of fractional line ``ln`` at pixel (v, u) (-1 when outside the table)."""
+    if analytic:
+        return _depth_of_line(ln, ray_a[v, u], ray_b[v, u], line_centre, inv_focal, alpha,
+                              beta)
+    pos = ln * steps
+    if not (pos >= 0.0 and pos <= lines_max):
+        return -1.0
+    i0 = int(pos)
+    if i0 >= lines_max:
+        i0 = lines_max - 1
+    w = pos - i0
+    nx = plane_normal[i0, 0] * (1 - w) + plane_normal[i0 + 1, 0] * w
+    ny = plane_normal[i0, 1] * (1 - w) + plane_normal[i0 + 1, 1] * w
+    nz = plane_normal[i0, 2] * (1 - w) + plane_normal[i0 + 1, 2] * w
+    d = plane_offset[i0] * (1 - w) + plane_offset[i0 + 1] * w
+    return d / (nx * ray_x[v, u] + ny * ray_y[v, u] + nz)
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _support_at(line, v, u, k, jump):
+    """8-neighbours of (v, u) whose integer line is within ``jump`` of ``k``."""
+    height, width = line.shape
+    c = 0
+    for vv in range(max(v - 1, 0), min(v + 2, height)):
+        for uu in range(max(u - 1, 0), min(u + 2, width)):
+            if vv == v and uu == u:
+                continue
+            d = line[vv, uu] - k
+            if line[vv, uu] >= 0 and d <= jump and d >= -jump:
+                c += 1
+    return c
+
+
+@_jit
+def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_centre,
+                  line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
+                  plane_offset, steps, min_depth, max_depth, run_start, window_sum,
+                  off_mask, flagged, fit_row, support_row, out_line, out_depth):
+    """Sub-line fit, support filter and triangulation in one row-major pass.
+
+    The same results as :func:`refine_columns` → :func:`support_count` → :func:`finalize`.
+    Rows are read top to bottom; row ``v`` is finished once row ``v + half`` is read. Per
+    column a running sum of the integer lines over the last ``2·half + 1`` rows gives the
+    fit of every full window (all rows in the pixel's run: the window mean, no slope);
+    clipped windows (run ends) fit a line directly. Pixels more than ``reject`` off their
+    fit are listed in ``flagged``; afterwards every pixel whose window holds one is fitted
+    again without them (the column code's second fit; windows without one keep their first
+    fit, as there) — rare: isolated off-by-one decodes. Each row is done in short straight
+    loops that LLVM vectorises.
+
+    Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int64,
+    ``off_mask`` (H, W) uint8 (zero on entry and on return), ``flagged`` (H·W, 2) int32,
+    ``fit_row`` (W,) float64, ``support_row`` (W,) int32. Outputs
+    ``out_line`` / ``out_depth`` (H, W)
+    float32, NaN = none. Returns ``(rejected by support, valid pixels, off pixels)``.
+    """
+    height, width = line.shape
+    full = 2 * half + 1
+    inv_full = 1.0 / full
+    inv_focal = 1.0 / line_focal
+    lines_max = plane_offset.size - 1
+    use_support = min_support > 0
+    window_sum[:] = 0
+    nflag = 0
+    rejected = 0
+    valid = 0
+    lag = half if refine else 0
+    for r in range(height + lag):
+        if r < height:
+            if r == 0:
+                for u in range(width):
+                    run_start[0, u] = 0
+            else:
+                for u in range(width):
+                    k = line[r, u]
+                    kp = line[r - 1, u]
+                    d = k - kp
+                    same = (k >= 0) & (kp >= 0) & (d <= jump) & (d >= -jump)
+                    run_start[r, u] = run_start[r - 1, u] if same else r
+            if refine:
+                if r >= full:
+                    for u in range(width):
+                        window_sum[u] += max(line[r, u], 0) - max(line[r - full, u], 0)
+                else:
+                    for u in range(width):
+                        window_sum[u] += max(line[r, u], 0)
+        v = r - lag
+        if v < 0:
+            continue
+        # 1. the fit of full windows (vectorised), NaN elsewhere; the others are listed
+        if refine:
+            below = min(v + half, height - 1)
+            bottom_ok = v + half < height
+            todo = 0
+            for u in range(width):
+                s = run_start[v, u]
+                has = line[v, u] >= 0
+                is_full = has & (s <= v - half) & bottom_ok & (run_start[below, u] == s)
+                fit_row[u] = window_sum[u] * inv_full if is_full else np.nan
+                todo += np.int32(has & ~is_full)
+            # 2. clipped windows (run ends; scalar, few)
+            for u in range(width if todo else 0):
+                if line[v, u] < 0 or fit_row[u] == fit_row[u]:
+                    continue
+                s = run_start[v, u]
+                lo = max(v - half, s)
+                hi = v
+                while hi + 1 <= below and run_start[hi + 1, u] == s:
+                    hi += 1
+                n = hi - lo + 1
+                if n < 3:
+                    continue
+                mv = 0.5 * (lo + hi)
+                mk = 0.0
+                for j in range(lo, hi + 1):
+                    mk += line[j, u]
+                mk /= n
+                cvv = 0.0
+                cvk = 0.0
+                for j in range(lo, hi + 1):
+                    dj = j - mv
+                    cvv += dj * dj
+                    cvk += dj * (line[j, u] - mk)
+                slope = cvk / cvv if cvv > 1e-6 else 0.0
+                fit_row[u] = mk + slope * (v - mv)
+            # 3. pixels far off their fit: their neighbours are refitted without them below
+            todo = 0
+            for u in range(width):
+                k = line[v, u]
+                todo += np.int32((k >= 0) & (abs(k - fit_row[u]) > reject))
+            for u in range(width if todo else 0):
+                k = line[v, u]
+                if k < 0 or not abs(k - fit_row[u]) > reject:
+                    continue
+                off_mask[v, u] = 1
+                flagged[nflag, 0] = v
+                flagged[nflag, 1] = u
+                nflag += 1
+        # 4. support: 8-neighbours within jump (vectorised inside, scalar at the border)
+        if use_support:
+            if v == 0 or v == height - 1:
+                for u in range(width):
+                    support_row[u] = _support_at(line, v, u, line[v, u], jump)
+            else:
+                support_row[0] = _support_at(line, v, 0, line[v, 0], jump)
+                support_row[width - 1] = _support_at(line, v, width - 1,
+                                                     line[v, width - 1], jump)
+                for u in range(1, width - 1):
+                    k = line[v, u]
+                    c = np.int32(0)
+                    for dv in range(-1, 2):
+                        for du in range(-1, 2):
+                            nb = line[v + dv, u + du]
+                            d = nb - k
+                            c += np.int32((nb >= 0) & (d <= jump) & (d >= -jump))
+                    support_row[u] = c - 1      # the pixel itself counted once
+        # 5. line choice, support filter, triangulation (vectorised when analytic)
+        if refine:
+            for u in range(width):
+                f = fit_row[u]
+                fit_row[u] = np.float64(np.float32(f)) if f == f else np.float64(line[v, u])
+        else:
+            for u in range(width):
+                fit_row[u] = line[v, u]
+        if not use_support:
+            for u in range(width):
+                support_row[u] = 8
+        row_rejected = 0
+        row_valid = 0
+        if analytic:
+            for u in range(width):
+                k = line[v, u]
+                ln = fit_row[u]
+                weak = support_row[u] < min_support
+                has = k >= 0
+                z = _depth_of_line(ln, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                   alpha, beta)
+                keep = has & (~weak) & (z >= min_depth) & (z <= max_depth)
+                row_rejected += np.int32(has & weak)
+                row_valid += np.int32(keep)
+                out_line[v, u] = ln if keep else np.nan
+                out_depth[v, u] = z if keep else np.nan
+        else:
+            for u in range(width):
+                k = line[v, u]
+                ln = fit_row[u]
+                weak = support_row[u] < min_support
+                has = k >= 0
+                z = _triangulate_line(ln, v, u, False, line_centre, inv_focal, alpha,
+                                      beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
+                                      plane_offset, steps, lines_max) if has else -1.0
+                keep = has & (~weak) & (z >= min_depth) & (z <= max_depth)
+                row_rejected += np.int32(has & weak)
+                row_valid += np.int32(keep)
+                out_line[v, u] = ln if keep else np.nan
+                out_depth[v, u] = z if keep else np.nan
+        rejected += row_rejected
+        valid += row_valid
+    # refit, without the off pixels, every pixel whose window holds one (the column
+    # code's second fit; windows without an off pixel keep their first fit)
+    for i in range(nflag):
+        v0 = flagged[i, 0]
+        u = flagged[i, 1]
+        s = run_start[v0, u]
+        e = v0
+        while e + 1 < min(v0 + 2 * half + 1, height) and run_start[e + 1, u] == s:
+            e += 1
+        for v in range(max(v0 - half, s), min(v0 + half, e) + 1):
+            lo = max(v - half, s)
+            hi = min(v + half, e)
+            c = 0.0
+            sv = 0.0
+            skk = 0.0
+            for j in range(lo, hi + 1):
+                w = 1.0 - off_mask[j, u]
+                c += w
+                sv += w * (j - s)
+                skk += w * line[j, u]
+            k = line[v, u]
+            f = np.nan
+            if c >= 2.5:
+                mk = skk / c
+                mv = sv / c
+                cvv = 0.0
+                cvk = 0.0
+                for j in range(lo, hi + 1):
+                    w = 1.0 - off_mask[j, u]
+                    dj = (j - s) - mv
+                    cvv += w * dj * dj
+                    cvk += w * dj * (line[j, u] - mk)
+                slope = cvk / cvv if cvv > 1e-6 else 0.0
+                f = mk + slope * ((v - s) - mv)
+            ln = np.float64(np.float32(f)) if f == f else np.float64(k)
+            was = out_depth[v, u] == out_depth[v, u]
+            keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
+            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
+                                  ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
+                                  steps, lines_max)
+            keep = keep and z >= min_depth and z <= max_depth
+            out_line[v, u] = ln if keep else np.nan
+            out_depth[v, u] = z if keep else np.nan
+            valid += (1 if keep else 0) - (1 if was else 0)
+    for i in range(nflag):
+        off_mask[flagged[i, 0], flagged[i, 1]] = 0
+    return rejected, valid, nflag

@@ -26,7 +26,7 @@ from . import geometry as geo
 from . import latency_field as lf
 from . import lines as ln
 from .backend import numba_kernels, resolve_backend
-from .time_map import TIME_STATISTICS, build_time_map
+from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map
 
 
 class DepthConfigError(ValueError):
@@ -146,6 +146,26 @@ class DepthEstimator:
         self.block_model = lf.BlockModel(self.geometry, self.calibration.extrinsics.T,
                                          c.latency_block_px)
         self.scan_window_us = float(c.scan_window_us or self.geometry.frame_period_us)
+        self._scratch = None
+        self._uniform_starts = ln._uniform_starts(self.geometry)
+
+    def _buffers(self):
+        """Scratch arrays of the numba path, allocated once and reused by every scan."""
+        if self._scratch is None:
+            height, width = self.geometry.shape
+            self._scratch = {
+                'time': np.empty(height * width, np.float32),
+                'resid': np.empty((height, width), np.float32),
+                'depth0': np.empty((height, width), np.float32),
+                'row_latency': np.empty(width, np.float64),
+                'run_start': np.empty((height, width), np.int32),
+                'window_sum': np.empty(width, np.int64),
+                'off_mask': np.zeros((height, width), np.uint8),
+                'off_pixels': np.empty((height * width, 2), np.int32),
+                'fit_row': np.empty(width, np.float64),
+                'support_row': np.empty(width, np.int32),
+            }
+        return self._scratch
 
     def reconfigure(self, config):
         """Apply a new :class:`DepthConfig` (geometry kept)."""
@@ -170,14 +190,35 @@ class DepthEstimator:
         projector power 0–1 in force (RigState.power; scales the latency floor).
         """
         t0 = time.perf_counter()
-        tm = self.time_map(events, origin_us)
+        pixels = None
+        if self.backend == 'numba' and self.config.time_statistic == 'first':
+            # the fast path: no per-pixel counts, pixels counted in the kernel
+            tm = self._first_time_map(events, origin_us)
+            pixels = tm.pixels
+        else:
+            tm = self.time_map(events, origin_us)
         t1 = time.perf_counter()
-        result = self.depth_from_time_map(tm.time_us, time_offset_us, power)
+        result = self.depth_from_time_map(tm.time_us, time_offset_us, power,
+                                          pixels_with_events=pixels)
         result.ms['time_map'] = 1e3 * (t1 - t0)
         result.ms['total'] = result.ms['time_map'] + result.ms['depth']
         result.stats.update(events_used=tm.used, events_out_of_bounds=tm.out_of_bounds,
                             events_outside_window=tm.outside_window)
         return result
+
+    def _first_time_map(self, events, origin_us):
+        g = self.geometry
+        for name in ('t', 'x', 'y', 'p'):
+            if events.dtype.names is None or name not in events.dtype.names:
+                raise TimeMapError('events must be a structured array with fields t, x, y, p')
+        out = np.empty(g.height * g.width, np.float32)
+        used, oob, outside, pixels = numba_kernels().time_map_first(
+            events['t'], events['x'], events['y'], events['p'], np.int64(origin_us),
+            self.scan_window_us, int(g.width), int(g.height), out)
+        tm = TimeMap(out.reshape(g.height, g.width), None, int(used), int(oob),
+                     int(outside))
+        tm.pixels = int(pixels)
+        return tm
 
     def prior_for(self, power=1.0):
         """Return the latency prior with the projector ``power`` in the brightest surface."""
@@ -194,20 +235,28 @@ class DepthEstimator:
                                          row_step=c.latency_step,
                                          per_pixel=c.per_pixel_latency, backend=self.backend)
 
-    def depth_from_time_map(self, tmap, time_offset_us=0.0, power=1.0):
-        """Return the :class:`DepthResult` of a time map (H, W) float32 [µs since origin]."""
+    def depth_from_time_map(self, tmap, time_offset_us=0.0, power=1.0,
+                            pixels_with_events=None):
+        """Return the :class:`DepthResult` of a time map (H, W) float32 [µs since origin].
+
+        ``pixels_with_events``: the count when the caller knows it (else counted here).
+        """
         c = self.config
         g = self.geometry
         prior = self.prior_for(power)
         tmap = np.ascontiguousarray(tmap, np.float32)
+        fast = self.backend == 'numba'
         ms = {}
         t = time.perf_counter()
         field_ = self.latency_field(tmap, time_offset_us, power)
         ms['latency'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        line_int, resid, depth0 = ln.decode_lines(tmap, field_.pixel_us, g,
-                                                  field_.inverse_reflectance, prior,
-                                                  self.backend)
+        if fast:
+            line_int, resid, depth0 = self._decode(tmap, field_, prior)
+        else:
+            line_int, resid, depth0 = ln.decode_lines(tmap, field_.pixel_us, g,
+                                                      field_.inverse_reflectance, prior,
+                                                      self.backend)
         ms['decode'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         layer_blocks = relabelled = 0
@@ -219,25 +268,74 @@ class DepthEstimator:
                 relabelled = ln.redecode_layer(tmap, depth0, line_int, resid, layer, g,
                                                c.latency_block_px, prior, self.backend)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
-        fit = None
-        if c.refine:
-            fit = ln.refine_lines(line_int, c.refine_half_window, c.refine_jump_lines,
-                                  c.refine_reject_lines, self.backend)
-        ms['refine'] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
         support = c.min_support if c.outlier_filter else 0
-        line, depth, rejected = self.finalize(line_int, fit, support)
+        t = time.perf_counter()
+        if fast:
+            # refine + support filter + triangulation fused in one row-major kernel
+            line, depth, rejected, valid = self.refine_finish(line_int, support)
+            ms['refine'] = 0.0
+        else:
+            fit = None
+            if c.refine:
+                fit = ln.refine_lines(line_int, c.refine_half_window, c.refine_jump_lines,
+                                      c.refine_reject_lines, self.backend)
+            ms['refine'] = 1e3 * (time.perf_counter() - t)
+            t = time.perf_counter()
+            line, depth, rejected = self.finalize(line_int, fit, support)
+            valid = int(np.count_nonzero(np.isfinite(depth)))
         ms['finalize'] = 1e3 * (time.perf_counter() - t)
         ms['depth'] = sum(ms.values())
-        stats = {'pixels_with_events': int(np.count_nonzero(np.isfinite(tmap))),
+        if pixels_with_events is None:
+            pixels_with_events = int(np.count_nonzero(np.isfinite(tmap)))
+        stats = {'pixels_with_events': int(pixels_with_events),
                  'decoded': int(np.count_nonzero(line_int >= 0)),
                  'rejected_support': int(rejected), 'layer_blocks': int(layer_blocks),
-                 'layer_relabelled': int(relabelled),
-                 'valid': int(np.count_nonzero(np.isfinite(depth))),
+                 'layer_relabelled': int(relabelled), 'valid': int(valid),
                  'ambiguous_blocks': int(np.count_nonzero(field_.ambiguous))}
         return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,
                            latency_us=field_.pixel_us, stats=stats, ms=ms)
+
+    def _decode(self, tmap, field_, prior):
+        """Integer lines with the numba kernel into reused scratch (numpy when it can't)."""
+        g = self.geometry
+        correct = field_.inverse_reflectance is not None
+        if (correct and len(prior.coeffs) > 1) or not self._uniform_starts:
+            return ln.decode_lines(tmap, field_.pixel_us, g, field_.inverse_reflectance,
+                                   prior, self.backend)
+        b = self._buffers()
+        line_int = np.empty(g.shape, np.int32)
+        numba_kernels().decode_lines_split(
+            tmap, field_.pixel_us,
+            field_.inverse_reflectance if correct else np.zeros((0, 0), np.float32),
+            float(prior.offset_us) if correct else 0.0,
+            float(prior.coeffs[0]) if correct and prior.coeffs else 0.0,
+            g.phase_even_us, g.phase_odd_us, g.scan_start_us, g.line_period_us,
+            int(g.lines), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
+            g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, b['row_latency'],
+            line_int, b['resid'], b['depth0'])
+        return line_int, b['resid'], b['depth0']
+
+    def refine_finish(self, line_int, min_support):
+        """Sub-line fit (when ``refine``), support filter and triangulation in one kernel.
+
+        The numba counterpart of :func:`.lines.refine_lines` + :meth:`finalize` (the same
+        results). Returns ``(line float32 (H, W), depth float32 (H, W) [m], rejected
+        pixels, valid pixels)``.
+        """
+        c = self.config
+        g = self.geometry
+        b = self._buffers()
+        out_line = np.empty(line_int.shape, np.float32)
+        out_depth = np.empty(line_int.shape, np.float32)
+        rejected, valid, _ = numba_kernels().refine_finish(
+            np.ascontiguousarray(line_int, np.int32), bool(c.refine),
+            int(c.refine_half_window), int(c.refine_jump_lines),
+            float(c.refine_reject_lines), int(min_support), bool(g.analytic), g.line_centre,
+            g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a, g.ray_b, g.ray_x, g.ray_y,
+            g.plane_normal, g.plane_offset, g.plane_table_steps, c.min_depth_m,
+            c.max_depth_m, b['run_start'], b['window_sum'], b['off_mask'], b['off_pixels'],
+            b['fit_row'], b['support_row'], out_line, out_depth)
+        return out_line, out_depth, int(rejected), int(valid)
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.
