@@ -10,7 +10,8 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   (``evspec_depth.conversions``);
 - ``stages_median_ms``: the pipeline's stages;
 - ``latency_ms`` / ``latency_p95_ms`` (unless ``--no-latency``): driver_node (virtual rig,
-  real time) and depth_node in one process on a private ROS domain; per received
+  real time) in its own process (``--one-process``: in this one) and depth_node + the
+  measuring subscriber in this process, on a private ROS domain; per received
   ``depth/image``: receive time − ``header.stamp`` (the ROS time the driver closed the
   packet holding the scan's last event), i.e. scan end → depth image in the subscriber;
   ``node_latency_median_ms``: the node's own part (receive of that packet → publish);
@@ -22,6 +23,7 @@ to one thread. The last stdout line is the JSON.
 
 import argparse
 import os
+import subprocess
 import sys
 import time
 
@@ -50,6 +52,11 @@ def build_parser():
     parser.add_argument('--rate', type=float, default=1.0,
                         help="driver_node's time factor for the live part (1 = 60 scans/s; "
                              'lower when the machine cannot sustain 60 Hz)')
+    parser.add_argument('--one-process', action='store_true',
+                        help='live part: driver_node in this process too (the old setup; '
+                             'the two nodes then compete for the GIL)')
+    parser.add_argument('--packet-time-us', type=int, default=1000,
+                        help="live part: driver_node's packet_time_us")
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
     add_depth_options(parser)
     return parser
@@ -110,8 +117,13 @@ def bench_scans(estimator, scans, warmup, repeats):
     }
 
 
-def live_latency(scene, distance_m, seconds, rate=1.0):
-    """Receive − stamp of depth/image with driver_node + depth_node in one process."""
+def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
+                 packet_time_us=1000):
+    """Receive − stamp of depth/image: driver_node in its own process (as a user runs it).
+
+    depth_node and the measuring subscriber share this process; with ``separate_driver``
+    false driver_node runs here too.
+    """
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.node import Node
@@ -122,17 +134,24 @@ def live_latency(scene, distance_m, seconds, rate=1.0):
     from evspec_driver.driver_node import DriverNode
     from evspec_driver.ros_utils import SENSOR_QOS
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    domain_id = 100 + os.getpid() % 100
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=100 + os.getpid() % 100)
+    rclpy.init(context=context, domain_id=domain_id)
     executor = MultiThreadedExecutor(num_threads=2, context=context)
     nodes = []
+    process = driver = None
     try:
-        driver = DriverNode(context=context, parameter_overrides=[
-            Parameter('scene', value=scene), Parameter('scene_distance_m', value=distance_m),
-            Parameter('rate', value=float(rate))])
+        if separate_driver:
+            process = _start_driver(domain_id, scene, distance_m, rate, packet_time_us)
+        else:
+            driver = DriverNode(context=context, parameter_overrides=[
+                Parameter('scene', value=scene),
+                Parameter('scene_distance_m', value=distance_m),
+                Parameter('rate', value=float(rate)),
+                Parameter('packet_time_us', value=int(packet_time_us))])
         depth = DepthNode(context=context)
         client = Node('depth_bench_client', context=context)
-        nodes = [driver, depth, client]
+        nodes = [n for n in (driver, depth, client) if n is not None]
         latencies = []
 
         def on_image(msg):
@@ -143,7 +162,7 @@ def live_latency(scene, distance_m, seconds, rate=1.0):
         client.create_subscription(Image, 'depth/image', on_image, SENSOR_QOS)
         for node in nodes:
             executor.add_node(node)
-        deadline = time.monotonic() + seconds + 5.0
+        deadline = time.monotonic() + seconds + 20.0     # start-up: discovery, JIT caches
         started = None
         while time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
@@ -151,20 +170,43 @@ def live_latency(scene, distance_m, seconds, rate=1.0):
                 started = time.monotonic()
                 latencies.clear()           # drop the start-up scans (JIT, discovery)
                 deadline = started + seconds
-        process = sorted(depth.process_ms)
+        node_ms = list(depth.latency_ms)[-len(latencies):] if latencies else []
+        process_ms = list(depth.process_ms)[-len(latencies):] if latencies else []
         return {'latency_ms': percentile(latencies, 50), 'latency_p95_ms':
                 percentile(latencies, 95), 'latency_samples': len(latencies),
                 'live_rate': rate, 'scans_per_s': len(latencies) / seconds,
-                'node_latency_median_ms': percentile(list(depth.latency_ms), 50),
-                'node_processing_median_ms': percentile(process, 50),
+                'live_setup': 'driver process' if separate_driver else 'one process',
+                'packet_time_us': int(packet_time_us),
+                'node_latency_median_ms': percentile(node_ms, 50),
+                'node_latency_p95_ms': percentile(node_ms, 95),
+                'node_processing_median_ms': percentile(process_ms, 50),
                 'node_dropped_scans': int(depth.counters['dropped_scans']),
-                'driver_pacing_resets': int(driver.counters['pacing_resets'])}
+                'driver_pacing_resets': (int(driver.counters['pacing_resets'])
+                                         if driver is not None else None),
+                'live_load_average': list(os.getloadavg())}
     finally:
+        if process is not None:
+            process.terminate()
+            try:
+                process.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
         for node in nodes:
             executor.remove_node(node)
             node.destroy_node()
         executor.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown(context=context)
+
+
+def _start_driver(domain_id, scene, distance_m, rate, packet_time_us):
+    """Start driver_node (virtual rig) as its own process on ``domain_id``, loopback only."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    command = [sys.executable, '-c', 'import sys; from evspec_driver.driver_node import main; '
+               'sys.exit(main())', '--ros-args', '--log-level', 'warn',
+               '-p', f'scene:={scene}', '-p', f'scene_distance_m:={float(distance_m)}',
+               '-p', f'rate:={float(rate)}', '-p', f'packet_time_us:={int(packet_time_us)}']
+    return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL)
 
 
 def main(argv=None):
@@ -182,7 +224,8 @@ def main(argv=None):
                        backend=estimator.backend, cpu_count=os.cpu_count(),
                        load_average=list(os.getloadavg()))
         if not args.no_latency:
-            payload.update(live_latency(args.scene, args.distance_m, args.latency_s, args.rate))
+            payload.update(live_latency(args.scene, args.distance_m, args.latency_s, args.rate,
+                                        not args.one_process, args.packet_time_us))
     except (ValueError, OSError) as error:
         return fail('depth_bench', str(error))
     print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth+msgs '
