@@ -198,3 +198,52 @@ def import_core_without_ros(package, env=None):
     result = subprocess.run([sys.executable, '-c', _BLOCK_ROS_IMPORTS.format(package=package)],
                             env=env, capture_output=True, text=True, timeout=120)
     return result.returncode, result.stdout + result.stderr
+
+
+def package_contract_tests(package, package_dir):
+    """Return the package-contract tests of one evspec package, for a test module's globals.
+
+    Lint (ament_flake8 config, ament_pep257), the core importing without rclpy, every
+    console script installed where ``ros2 run`` looks, nodes logging ``ready`` and exiting 0
+    on SIGINT, tools answering ``--help``. Use in ``test/test_<pkg>_package_contract.py``::
+
+        globals().update(package_contract_tests('evspec_depth', Path(__file__).parents[1]))
+    """
+    import subprocess
+    from pathlib import Path
+
+    import pytest
+    package_dir = Path(package_dir)
+
+    def test_flake8_ament_config():
+        errors = flake8_errors(package_dir)
+        assert not errors, '\n'.join(errors)
+
+    def test_pep257():
+        assert pep257_errors(package_dir) == 0, 'pep257 found docstring problems'
+
+    def test_core_imports_without_ros():
+        rc, output = import_core_without_ros(package)
+        assert rc == 0, output
+
+    def test_every_console_script_is_installed_where_ros2_run_looks():
+        declared = console_scripts(package_dir / 'setup.py')
+        installed = installed_executables(package)
+        assert declared, 'setup.py declares no executables'
+        missing = sorted(set(declared) - set(installed))
+        assert not missing, f'not in lib/{package}/ (rebuild with make build?): {missing}'
+
+    @pytest.mark.parametrize('executable', console_scripts(package_dir / 'setup.py'))
+    def test_executable_starts_and_stops_cleanly(executable, ros_env):
+        from ament_index_python.packages import get_package_prefix
+        path = Path(get_package_prefix(package)) / 'lib' / package / executable
+        if executable.endswith('_node'):
+            rc, output = run_until_sigint([str(path)], ros_env, ready_text='ready')
+            assert rc == 0, f'{executable} exit code {rc} on SIGINT:\n{output}'
+        else:
+            result = subprocess.run([str(path), '--help'], env=ros_env, capture_output=True,
+                                    text=True, timeout=60)
+            assert result.returncode == 0, result.stdout + result.stderr
+            assert 'usage' in result.stdout.lower()
+
+    return {name: value for name, value in locals().items() if name.startswith('test_')}
