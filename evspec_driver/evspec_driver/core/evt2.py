@@ -24,10 +24,10 @@ Events outside the sensor (``x >= width`` / ``y >= height`` when given, else bey
 
 import numpy as np
 
-from .codec_errors import (DecoderStats, EventOutOfRangeError, as_byte_array, numba_kernels,
-                           resolve_backend, validate_geometry)
+from .codec_errors import EventOutOfRangeError, numba_kernels
 from .events import EVENT_DTYPE, TRIGGER_DTYPE
 from .evt3 import _check_sorted_times, _field, _add_counters, _trimmed
+from .stream_decoder import StreamDecoder
 
 WORD_DTYPE = np.dtype('<u4')
 
@@ -45,66 +45,23 @@ MAX_TIME_HIGH_US = ((1 << 28) - 1) << TIME_LOW_BITS
 TIME_LOOP_US = MAX_TIME_HIGH_US + (1 << TIME_LOW_BITS)    # 2**34 us
 LOOP_THRESHOLD_US = 10_000
 
-DECODE_BLOCK_WORDS = 1 << 22
 
-
-class Evt2Decoder:
+class Evt2Decoder(StreamDecoder):
     """Stateful EVT 2.0 decoder: feed packets in order (split anywhere), get events out.
 
-    width, height: sensor size [pixels] or ``None``; backend: 'numpy', 'numba' or ``None``.
-    ``decode(a)`` then ``decode(b)`` gives exactly ``decode(a + b)``; :meth:`finish` counts an
-    incomplete last word in ``stats.trailing_bytes``.
+    Arguments and the shared packet handling: :class:`~.stream_decoder.StreamDecoder`.
     """
 
-    def __init__(self, width=None, height=None, backend=None):
-        self.width, self.height = validate_geometry(width, height)
-        self.backend = resolve_backend(backend)
-        if self.backend == 'numba':
-            numba_kernels().warm_up()
-        self.stats = DecoderStats()
-        self._reset_state()
+    WORD_DTYPE = WORD_DTYPE
+    ADDRESS_LIMIT = ADDRESS_LIMIT
 
     def _reset_state(self):
-        self._pending = b''
+        super()._reset_state()
         self._started = False
         self._base_us = 0        # last TIME_HIGH << 6, rollover-extended [us]
         self._shift_us = 0       # rollovers so far * 2**34 [us]
 
-    def reset(self):
-        """Forget all stream state and counters."""
-        self.stats = DecoderStats()
-        self._reset_state()
-
-    def decode(self, data):
-        """Decode one packet.
-
-        Returns ``(events, triggers)``: ``EVENT_DTYPE`` (n,) and ``TRIGGER_DTYPE`` (k,).
-        """
-        raw = as_byte_array(data)
-        if self._pending:
-            raw = np.concatenate((np.frombuffer(self._pending, dtype=np.uint8), raw))
-            self._pending = b''
-        usable = raw.size - raw.size % 4
-        if usable != raw.size:
-            self._pending = raw[usable:].tobytes()
-        words = raw[:usable].view(WORD_DTYPE)
-        if self.backend == 'numba':
-            return self._decode_numba(words)
-        if words.size <= DECODE_BLOCK_WORDS:
-            return self._decode_numpy(words)
-        parts = [self._decode_numpy(words[start:start + DECODE_BLOCK_WORDS])
-                 for start in range(0, words.size, DECODE_BLOCK_WORDS)]
-        return (np.concatenate([events for events, _ in parts]),
-                np.concatenate([triggers for _, triggers in parts]))
-
-    def finish(self):
-        """Mark the end of the stream; returns (and counts) the bytes of an incomplete word."""
-        trailing = len(self._pending)
-        self.stats.trailing_bytes += trailing
-        self._pending = b''
-        return trailing
-
-    def _decode_numba(self, words):
+    def _decode_words_numba(self, words):
         kernels = numba_kernels()
         state = np.array([self._started, self._base_us, self._shift_us], dtype=np.int64)
         counters = np.zeros(kernels.COUNTER_SIZE, dtype=np.int64)
@@ -122,13 +79,7 @@ class Evt2Decoder:
         _add_counters(self.stats, counters, kernels, words.size, n_events, n_triggers)
         return _trimmed(events, n_events), _trimmed(triggers, n_triggers)
 
-    def _x_limit(self):
-        return self.width if self.width is not None else ADDRESS_LIMIT
-
-    def _y_limit(self):
-        return self.height if self.height is not None else ADDRESS_LIMIT
-
-    def _decode_numpy(self, words):
+    def _decode_words(self, words):
         stats = self.stats
         stats.words += words.size
         word_type = words >> 28

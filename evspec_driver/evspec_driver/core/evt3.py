@@ -55,9 +55,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .codec_errors import (CodecError, DecoderStats, EventOutOfRangeError, UnsortedEventsError,
-                           as_byte_array, numba_kernels, resolve_backend, validate_geometry)
+from .codec_errors import (CodecError, EventOutOfRangeError, UnsortedEventsError, numba_kernels,
+                           resolve_backend, validate_geometry)
 from .events import EVENT_DTYPE, TRIGGER_DTYPE
+from .stream_decoder import StreamDecoder
 
 WORD_DTYPE = np.dtype('<u2')
 
@@ -81,7 +82,6 @@ TIME_LOOP_US = 1 << 24         # period of the 24-bit sensor clock [us]
 TIME_HIGH_LOOP_THRESHOLD = 1 << 11   # a TIME_HIGH this many units backwards is a rollover
 MAX_TIME_HIGH_STEP = TIME_HIGH_LOOP_THRESHOLD - 1   # largest forward step the encoder emits
 
-DECODE_BLOCK_WORDS = 1 << 22   # words decoded per internal block (bounds temporary memory)
 
 _IS_STATE_WORD = np.zeros(16, dtype=bool)
 _IS_STATE_WORD[[TYPE_ADDR_Y, TYPE_ADDR_Y_NON_CD, TYPE_VECT_BASE_X, TYPE_TIME_LOW,
@@ -181,30 +181,21 @@ def _forward_fill_index(mask):
     return np.maximum.accumulate(positions) if mask.size else positions
 
 
-class Evt3Decoder:
+class Evt3Decoder(StreamDecoder):
     """Stateful EVT 3.0 decoder: feed it packets in order, get events out.
 
     Packets may be split anywhere (inside a word, between a VECT_BASE_X and its vectors,
     between a TIME_HIGH and the events it times): the concatenated output of
     ``decode(a)``, ``decode(b)`` equals ``decode(a + b)``. Call :meth:`finish` at the end of
-    the stream to account for a dangling half word (``stats.trailing_bytes``).
-
-    width, height: sensor size [pixels] or ``None``; events outside it are dropped and
-    counted in ``stats.out_of_bounds``.
-    backend: 'numpy', 'numba' or ``None`` (see :func:`codec_errors.resolve_backend`); both
-    give identical results.
+    the stream to account for a dangling half word (``stats.trailing_bytes``). Arguments
+    and the shared packet handling: :class:`~.stream_decoder.StreamDecoder`.
     """
 
-    def __init__(self, width=None, height=None, backend=None):
-        self.width, self.height = validate_geometry(width, height)
-        self.backend = resolve_backend(backend)
-        if self.backend == 'numba':
-            numba_kernels().warm_up()
-        self.stats = DecoderStats()
-        self._reset_state()
+    WORD_DTYPE = WORD_DTYPE
+    ADDRESS_LIMIT = ADDRESS_LIMIT
 
     def _reset_state(self):
-        self._pending = b''          # 0 or 1 byte of an incomplete word
+        super()._reset_state()
         self._started = False        # a TIME_HIGH has been seen
         self._time_high_raw = -1     # last TIME_HIGH payload (12 bits)
         self._time_loops = 0         # rollovers so far
@@ -218,58 +209,12 @@ class Evt3Decoder:
         self._vector_advance = 0     # columns advanced by vectors since that base [pixels]
         self._vector_base_seen = False
 
-    def reset(self):
-        """Forget all stream state and counters (e.g. after a seek or a bag loop)."""
-        self.stats = DecoderStats()
-        self._reset_state()
-
     @property
     def last_time_us(self):
         """Sensor time [us] after the last decoded word, or ``None`` before any time base."""
         if not self._started:
             return None
         return self._time_high_us + self._time_low
-
-    def decode(self, data):
-        """Decode one packet.
-
-        data: bytes-like or numpy array of EVT 3.0 words (any length; a trailing odd byte is
-        kept for the next call).
-        Returns ``(events, triggers)``: ``EVENT_DTYPE`` (n,) and ``TRIGGER_DTYPE`` (k,) arrays.
-        """
-        raw = as_byte_array(data)
-        if self._pending:
-            if raw.size == 0:
-                return np.empty(0, EVENT_DTYPE), np.empty(0, TRIGGER_DTYPE)
-            joined = np.empty(raw.size + 1, dtype=np.uint8)
-            joined[0] = self._pending[0]
-            joined[1:] = raw
-            raw = joined
-            self._pending = b''
-        usable = raw.size & ~1
-        if usable != raw.size:
-            self._pending = raw[usable:].tobytes()
-        words = raw[:usable].view(WORD_DTYPE)
-        if self.backend == 'numba':
-            return self._decode_words_numba(words)
-        if words.size <= DECODE_BLOCK_WORDS:
-            return self._decode_words(words)
-        event_parts, trigger_parts = [], []
-        for start in range(0, words.size, DECODE_BLOCK_WORDS):
-            events, triggers = self._decode_words(words[start:start + DECODE_BLOCK_WORDS])
-            event_parts.append(events)
-            trigger_parts.append(triggers)
-        return np.concatenate(event_parts), np.concatenate(trigger_parts)
-
-    def finish(self):
-        """Mark the end of the stream: a dangling half word counts as ``trailing_bytes``.
-
-        Returns the number of trailing bytes (0 for a complete stream).
-        """
-        trailing = len(self._pending)
-        self.stats.trailing_bytes += trailing
-        self._pending = b''
-        return trailing
 
     # -- compiled path ---------------------------------------------------------------------
 
@@ -283,8 +228,7 @@ class Evt3Decoder:
         max_events, max_triggers = kernels.evt3_output_bounds(words)
         events = np.empty(max_events, dtype=EVENT_DTYPE)
         triggers = np.empty(max_triggers, dtype=TRIGGER_DTYPE)
-        x_limit = self.width if self.width is not None else ADDRESS_LIMIT
-        y_limit = self.height if self.height is not None else ADDRESS_LIMIT
+        x_limit, y_limit = self._x_limit(), self._y_limit()
         n_events, n_triggers = kernels.evt3_decode(
             words, state, counters, x_limit, y_limit, events['t'], events['x'], events['y'],
             events['p'], triggers['t'], triggers['id'], triggers['p'])
@@ -470,8 +414,7 @@ class Evt3Decoder:
             event_row = np.repeat(event_row, counts)
             event_polarity = np.repeat(word_polarity, counts)
 
-        x_limit = self.width if self.width is not None else ADDRESS_LIMIT
-        y_limit = self.height if self.height is not None else ADDRESS_LIMIT
+        x_limit, y_limit = self._x_limit(), self._y_limit()
         outside = (x >= x_limit) | (event_row >= y_limit)
         if outside.any():
             inside = ~outside
