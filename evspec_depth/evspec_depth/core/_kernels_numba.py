@@ -573,3 +573,74 @@ def finalize(line_int, fit, support, min_support, analytic, line_centre, line_fo
             out_line[v, u] = ln if keep else np.nan
             out_depth[v, u] = z if keep else np.nan
     return dropped
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
+    return line_centre + line_focal * (alpha - z * ray_a) / (z * ray_b - beta)
+
+
+@_jit
+def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
+                   ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
+                   phase_odd, line_start, law_offset, cos_min, out):
+    """One lower-envelope pass (``core.surface_envelope``); ``out`` = new lines.
+
+    Returns how many pixels moved.
+    """
+    height, width = line.shape
+    size = 2 * radius + 1
+    buf = np.empty(size * size)
+    changed = 0
+    for v in range(height):
+        for u in range(width):
+            k = line[v, u]
+            out[v, u] = k
+            zi = np.float64(depth[v, u])
+            if k < 0 or not (zi > 0):
+                continue
+            a = np.float64(ray_a[v, u])
+            b = np.float64(ray_b[v, u])
+            li = np.float64(k)
+            suspect = False
+            for dv in range(-1, 2):
+                y = v + dv
+                if y < 0 or y >= height:
+                    continue
+                for du in range(-1, 2):
+                    x = u + du
+                    if (dv == 0 and du == 0) or x < 0 or x >= width:
+                        continue
+                    zj = np.float64(depth[y, x])
+                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                        continue
+                    c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
+                    if li - c > threshold:
+                        suspect = True
+            if not suspect:
+                continue
+            n = 0
+            for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                    zj = np.float64(depth[y, x])
+                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                        continue
+                    c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
+                    if math.isfinite(c):
+                        buf[n] = c
+                        n += 1
+            if n < min_count:
+                continue
+            vals = np.sort(buf[:n])
+            ref = vals[int(math.floor(quantile * (n - 1)))]
+            if li - ref > threshold:
+                new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
+                t = np.float64(tmap[v, u])
+                pk = phase_odd[v, u] if k % 2 else phase_even[v, u]
+                pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
+                excess_now = t - (line_start[k] + pk) - law_offset
+                excess_new = t - (line_start[new] + pn) - law_offset
+                if excess_now > 0 and excess_new * cos_min <= excess_now:
+                    out[v, u] = new
+                    changed += 1
+    return changed

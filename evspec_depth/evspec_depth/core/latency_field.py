@@ -366,11 +366,14 @@ def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
     return hist
 
 
-def second_layer(depth_hist, min_votes):
-    """Per block the inverse-depth bin of a second surface (-1 = none).
+def second_layer(depth_hist, min_votes, nearer=True):
+    """Per block the inverse-depth bin of the layer that gets its own latency (-1 = none).
 
     The dominant bin ±2 is masked; the largest remaining bin (its ±1 neighbours summed)
-    with at least ``min_votes`` pixels is the second layer.
+    with at least ``min_votes`` pixels is the second surface. With ``nearer`` the layer is
+    the nearer of the two (the larger inverse depth): the block's own latency is that of
+    the surface with the tightest votes — a bright wall even where a dark twig in front of
+    it has more pixels — so the thin near object is the one to re-decode.
     """
     h = depth_hist.astype(np.float64)
     smooth = h.copy()
@@ -382,6 +385,8 @@ def second_layer(depth_hist, min_votes):
     masked = np.where(np.abs(idx - dom[:, None]) <= 2, -1.0, smooth)
     second = np.argmax(masked, axis=1)
     ok = masked[np.arange(h.shape[0]), second] >= min_votes
+    if nearer:
+        second = np.maximum(second, dom)
     return np.where(ok, second, -1).astype(np.int32)
 
 
@@ -436,7 +441,7 @@ class LayerField:
 
 
 def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
-                   backend=None):
+                   nearer=True, backend=None):
     """Latency of each block's second depth layer (:class:`LayerField`).
 
     ``depth`` (H, W) float32 [m]: the first decode's depth (±1 line). Pixels whose
@@ -445,7 +450,7 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
     """
     nby, nbx = model.shape
     dh = depth_histogram(depth, block, nbx, nby, backend=backend)
-    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)))
+    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)), nearer)
     nblocks = nby * nbx
     nan = np.full(nblocks, np.nan)
     if not (layer_bin >= 0).any():

@@ -25,6 +25,7 @@ from evspec_driver.core import calibration as cal
 from . import geometry as geo
 from . import latency_field as lf
 from . import lines as ln
+from . import surface_envelope as se
 from .backend import numba_kernels, resolve_backend
 from .time_map import TIME_STATISTICS, build_time_map
 
@@ -43,7 +44,9 @@ class DepthConfig:
     ``latency_block_px``: block size of the latency field (every ``latency_step``-th row
     and column votes); ``per_pixel_latency``: correct each pixel's latency for its own distance
     through the time-map law; ``layer_split``: a second latency per block for a second
-    depth layer (a thin object in front of a wall); ``reflectance_max`` and
+    depth layer (a thin object in front of a wall); ``envelope``: pull pixels decoded
+    lines too late (grazing flanks of a dark surface) onto the lower envelope of their
+    surface (:mod:`.surface_envelope`); ``reflectance_max`` and
     ``latency_tolerance_us``: the latency floor rule; ``refine`` (+ ``refine_half_window``
     rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit;
     ``outlier_filter`` + ``min_support``: neighbours a pixel needs; ``min_depth_m`` /
@@ -57,6 +60,7 @@ class DepthConfig:
     latency_step: int = 4
     per_pixel_latency: bool = True
     layer_split: bool = True
+    envelope: bool = True
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     refine: bool = True
@@ -220,6 +224,12 @@ class DepthEstimator:
                                                c.latency_block_px, prior, self.backend)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
+        moved = 0
+        if c.envelope:
+            moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
+                                         backend=self.backend)
+        ms['envelope'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
         fit = None
         if c.refine:
             fit = ln.refine_lines(line_int, c.refine_half_window, c.refine_jump_lines,
@@ -233,7 +243,7 @@ class DepthEstimator:
         stats = {'pixels_with_events': int(np.count_nonzero(np.isfinite(tmap))),
                  'decoded': int(np.count_nonzero(line_int >= 0)),
                  'rejected_support': int(rejected), 'layer_blocks': int(layer_blocks),
-                 'layer_relabelled': int(relabelled),
+                 'layer_relabelled': int(relabelled), 'envelope_moved': int(moved),
                  'valid': int(np.count_nonzero(np.isfinite(depth))),
                  'ambiguous_blocks': int(np.count_nonzero(field_.ambiguous))}
         return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,

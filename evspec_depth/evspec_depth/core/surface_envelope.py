@@ -1,0 +1,151 @@
+"""Lower-envelope re-decode: pull late-decoded pixels back onto their surface.
+
+Why: a pixel's latency is ``a + c / I`` with ``I ∝ R cosθ / d²``. Inside one surface of
+one reflectance the facing pixels (cosθ ≈ 1) fire earliest; that is the latency the block
+and layer votes find (their histogram peak). Pixels of the same surface seen at grazing
+incidence (the flanks of a dark twig: cosθ 0.2–0.5) are later by tens of µs — one or more
+line periods — so decoded with the surface's latency they land on a line ``m ≥ 1`` too
+*high* (the decode takes ``t − L`` later than the true pass). The error is one-sided: a
+latency can be underestimated by the facing value, never overestimated.
+
+So the true line of pixel ``i`` is near the *lower envelope* of what its neighbours on the
+same surface say: for every neighbour ``j`` within ``radius`` px whose depth is within
+``rel_tol`` of the pixel's own (the same layer, not the wall 0.6 m behind), the line that
+pixel ``i`` would see at ``z_j`` (``line_at_depth``, closed form of the light planes) is a
+candidate; the ``quantile``-th smallest candidate is the reference. A pixel more than
+``threshold`` lines above its reference takes the rounded reference. Applied ``iterations``
+times (Jacobi: every pass reads the previous pass), so the correction spreads across the
+flank of a surface.
+
+Physics gate: a move must be possible for a surface whose facing latency is the pixel's
+latency at its current line, ``L_now`` (the decode put it there): the latency at the new
+line, ``L_new = t − pass(new)``, must satisfy ``(L_new − a) · cos_min ≤ L_now − a``
+(``a``: the law's offset; ``cos_min``: the most grazing incidence that still fires). A bright
+wire (``L_now − a`` ≈ 4 µs) can then move at most one line, a dark twig (≈ 25 µs) five or
+six — a wire crossing another wire at a similar depth is not pulled onto it.
+
+Cost: the window is visited only for *suspect* pixels — some 8-neighbour on the same
+surface says a line more than ``threshold`` below; smooth surfaces decoded right have none.
+"""
+
+import numpy as np
+
+from .backend import numba_kernels, resolve_backend
+
+RADIUS_PX = 5
+QUANTILE = 0.15
+THRESHOLD_LINES = 1.2
+REL_TOL = 0.2
+MIN_COUNT = 5
+ITERATIONS = 2
+COS_MIN = 0.15
+
+
+def line_at_depth(geometry, depth, sel=(slice(None),)):
+    """Fractional line that lights pixel(s) ``sel`` at ``depth`` [m] (closed form).
+
+    Inverse of ``Z = (α + β b)/(A + B b)``: ``b = (α − Z A)/(Z B − β)``,
+    ``ℓ = c + f b``; NaN where undefined.
+    """
+    g = geometry
+    z = np.asarray(depth, np.float64)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        b = (g.coef_alpha - z * g.ray_a[sel]) / (z * g.ray_b[sel] - g.coef_beta)
+    return g.line_centre + g.line_focal * b
+
+
+def _same_surface(zi, zj, rel_tol):
+    with np.errstate(divide='ignore', invalid='ignore'):
+        return np.isfinite(zj) & (zj > 0) & (np.abs(zi / zj - 1.0) < rel_tol)
+
+
+def _pass_time_numpy(g, line, sel):
+    k = np.asarray(line, np.int64)
+    phase = np.where(k % 2 == 1, g.phase_odd_us[sel], g.phase_even_us[sel])
+    return g.line_start_us[k] + phase.astype(np.float64)
+
+
+def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_tol,
+                         min_count, law_offset, cos_min):
+    height, width = line.shape
+    valid = (line >= 0) & np.isfinite(depth) & (depth > 0)
+    z = np.where(valid, depth, np.nan).astype(np.float64)
+    pad = np.pad(z, radius, constant_values=np.nan)
+    vi, ui = np.nonzero(valid)
+    zi = z[vi, ui]
+    li = line[vi, ui].astype(np.float64)
+    # suspects: an 8-neighbour on the same surface says more than `threshold` lines below
+    suspect = np.zeros(vi.size, bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv == 0 and du == 0:
+                continue
+            zj = pad[vi + radius + dv, ui + radius + du]
+            c = line_at_depth(g, zj, (vi, ui))
+            suspect |= _same_surface(zi, zj, rel_tol) & (li - c > threshold)
+    vi, ui, zi, li = vi[suspect], ui[suspect], zi[suspect], li[suspect]
+    out = line.copy()
+    if not vi.size:
+        return out, 0
+    size = 2 * radius + 1
+    cands = np.full((vi.size, size * size), np.inf)
+    n = 0
+    for dv in range(-radius, radius + 1):
+        for du in range(-radius, radius + 1):
+            zj = pad[vi + radius + dv, ui + radius + du]
+            c = line_at_depth(g, zj, (vi, ui))
+            ok = _same_surface(zi, zj, rel_tol) & np.isfinite(c)
+            cands[:, n] = np.where(ok, c, np.inf)
+            n += 1
+    cands.sort(axis=1)
+    count = np.count_nonzero(np.isfinite(cands), axis=1)
+    k = np.floor(quantile * np.maximum(count - 1, 0)).astype(np.int64)
+    ref = cands[np.arange(vi.size), k]
+    fix = (count >= min_count) & (li - ref > threshold)
+    vi, ui, li, ref = vi[fix], ui[fix], li[fix], ref[fix]
+    new = np.clip(np.floor(ref + 0.5), 0, g.lines - 1).astype(np.int64)
+    t = tmap[vi, ui].astype(np.float64)
+    excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
+    excess_new = t - _pass_time_numpy(g, new, (vi, ui)) - law_offset
+    allowed = (excess_now > 0) & (excess_new * cos_min <= excess_now)
+    out[vi[allowed], ui[allowed]] = new[allowed].astype(line.dtype)
+    return out, int(np.count_nonzero(allowed))
+
+
+def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
+                      quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
+                      min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
+                      backend=None):
+    """Move pixels decoded too late onto the lower envelope of their surface (module doc).
+
+    ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
+    lines; both updated in place (the depth of a moved pixel is that of its new integer
+    line). ``tmap`` (H, W) float32 [µs since the origin]; ``law_offset_us``: the latency
+    law's offset ``a`` [µs]. Returns how many pixel updates were made over all passes.
+    """
+    from .lines import _line_depth_numpy
+    g = geometry
+    total = 0
+    use_numba = resolve_backend(backend) == 'numba'
+    for _ in range(int(iterations)):
+        if use_numba:
+            new = np.empty_like(line)
+            changed = int(numba_kernels().envelope_lines(
+                line, depth, tmap, int(radius), float(quantile), float(threshold),
+                float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
+                g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
+                g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
+                new))
+        else:
+            new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
+                                                float(quantile), float(threshold),
+                                                float(rel_tol), int(min_count),
+                                                float(law_offset_us), float(cos_min))
+        if not changed:
+            break
+        moved = new != line
+        v, u = np.nonzero(moved)
+        line[v, u] = new[v, u]
+        depth[v, u] = _line_depth_numpy(new[v, u], g, (v, u))
+        total += changed
+    return total

@@ -1,0 +1,92 @@
+"""Lower-envelope re-decode and nearer-layer choice: synthetic surfaces with late flanks."""
+
+import numpy as np
+import pytest
+
+from evspec_depth.core import latency_field as lf
+from evspec_depth.core import lines as ln
+from evspec_depth.core import surface_envelope as se
+
+BACKENDS = ('numpy', 'numba')
+OFFSET_US = 5.0
+
+
+def _patch(g, depth_m, latency_us, late_lines, rows=slice(200, 260), cols=slice(300, 340),
+           flank=slice(318, 321)):
+    """Plane patch decoded right except a vertical flank decoded ``late_lines`` too high.
+
+    Returns ``(line, depth, tmap, true_line, flank_mask)``; the flank fired
+    ``late_lines`` line periods late (grazing incidence), the rest at ``latency_us``.
+    """
+    shape = g.shape
+    true = np.full(shape, -1, np.int64)
+    truef = se.line_at_depth(g, np.full(shape, depth_m))
+    true[rows, cols] = np.floor(truef[rows, cols] + 0.5).astype(np.int64)
+    valid = true >= 0
+    flank_cols = flank
+    flank = np.zeros(shape, bool)
+    flank[rows, flank_cols] = True
+    tmap = np.full(shape, np.nan, np.float32)
+    v, u = np.nonzero(valid)
+    passes = se._pass_time_numpy(g, true[v, u], (v, u))
+    late = flank[v, u] * late_lines * g.line_period_us
+    tmap[v, u] = passes + latency_us + late
+    line = np.where(valid, true + np.where(flank, late_lines, 0), -1).astype(np.int32)
+    depth = np.full(shape, np.nan, np.float32)
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    return line, depth, tmap, true, flank
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_dark_grazing_flank_is_pulled_back_to_its_surface(estimator, backend):
+    g = estimator.geometry
+    line, depth, tmap, true, flank = _patch(g, 1.0, 30.0, 3)
+    assert np.all(line[flank] - true[flank] == 3)
+    moved = se.envelope_redecode(line, depth, tmap, g, OFFSET_US, backend=backend)
+    assert moved > 0
+    assert np.all(np.abs(line[flank] - true[flank]) <= 1)
+    rest = (true >= 0) & ~flank
+    assert np.count_nonzero(line[rest] != true[rest]) <= 0.01 * np.count_nonzero(rest)
+    np.testing.assert_allclose(depth[flank], ln._line_depth_numpy(line[flank], g,
+                                                                  np.nonzero(flank)),
+                               rtol=1e-6)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_bright_surface_cannot_move_three_lines(estimator, backend):
+    """A bright wire (9 µs latency) cannot be 3 lines late: the physics gate refuses."""
+    g = estimator.geometry
+    line, depth, tmap, true, flank = _patch(g, 1.0, 9.0, 3)
+    before = line.copy()
+    se.envelope_redecode(line, depth, tmap, g, OFFSET_US, backend=backend)
+    np.testing.assert_array_equal(line[flank], before[flank])
+
+
+def test_envelope_numpy_and_numba_agree(estimator):
+    g = estimator.geometry
+    rng = np.random.default_rng(3)
+    line, depth, tmap, true, flank = _patch(g, 0.9, 28.0, 4)
+    noisy = (true >= 0) & (rng.random(true.shape) < 0.1)
+    line[noisy] += rng.integers(0, 5, np.count_nonzero(noisy)).astype(np.int32)
+    v, u = np.nonzero(true >= 0)
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    out = {}
+    for backend in BACKENDS:
+        lc, dc = line.copy(), depth.copy()
+        n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend)
+        out[backend] = (n, lc, dc)
+    assert out['numpy'][0] == out['numba'][0] > 0
+    np.testing.assert_array_equal(out['numpy'][1], out['numba'][1])
+    np.testing.assert_allclose(out['numpy'][2], out['numba'][2], rtol=1e-6, equal_nan=True)
+
+
+def test_layer_of_a_block_is_the_nearer_surface():
+    hist = np.zeros((2, lf.INVERSE_DEPTH_BINS), np.int32)
+    blob = np.array([1, 2, 1])
+    hist[0, 11:14] = 25 * blob     # wall dominant, twig second
+    hist[0, 19:22] = 5 * blob
+    hist[1, 19:22] = 25 * blob     # twig dominant, wall second
+    hist[1, 11:14] = 5 * blob
+    assert list(lf.second_layer(hist, 5)) == [20, 20]
+    assert list(lf.second_layer(hist, 5, nearer=False)) == [20, 12]
+    assert list(lf.second_layer(hist, 30)) == [-1, -1]
