@@ -599,6 +599,17 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             zi = np.float64(depth[v, u])
             if k < 0 or not (zi > 0):
                 continue
+            if k < 1:
+                continue
+            # exact early exit: if even a one-line move fails the latency-law gate, any
+            # larger one does (passes are monotone in the line)
+            t = np.float64(tmap[v, u])
+            pk = phase_odd[v, u] if k % 2 else phase_even[v, u]
+            p1 = phase_even[v, u] if k % 2 else phase_odd[v, u]
+            excess_now = t - (line_start[k] + pk) - law_offset
+            if not (excess_now > 0) or \
+                    (t - (line_start[k - 1] + p1) - law_offset) * cos_min > excess_now:
+                continue
             a = np.float64(ray_a[v, u])
             b = np.float64(ray_b[v, u])
             li = np.float64(k)
@@ -635,10 +646,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             ref = vals[int(math.floor(quantile * (n - 1)))]
             if li - ref > threshold:
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
-                t = np.float64(tmap[v, u])
-                pk = phase_odd[v, u] if k % 2 else phase_even[v, u]
                 pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
-                excess_now = t - (line_start[k] + pk) - law_offset
                 excess_new = t - (line_start[new] + pn) - law_offset
                 if excess_now > 0 and excess_new * cos_min <= excess_now:
                     out[v, u] = new
