@@ -57,6 +57,7 @@ class DriverConfig:
     realtime: bool
     rate: float
     loop: bool
+    start_delay_s: float
     packet_time_us: int
     max_packet_events: int
     queue_limit: int
@@ -142,6 +143,10 @@ class DriverNode(Node):
                                read_only=True),
             loop=declare_bool(self, 'loop', False, 'replay: restart at the end',
                               read_only=True),
+            start_delay_s=declare_float(self, 'start_delay_s', 0.0, 0.0, 60.0,
+                                        'raw / bag replay: wait this long before the first '
+                                        'packet so subscribers can connect [s]',
+                                        read_only=True),
             packet_time_us=declare_int(self, 'packet_time_us', 1000, 50, 100000,
                                        'close a packet after this much sensor time [us]',
                                        read_only=True),
@@ -207,6 +212,8 @@ class DriverNode(Node):
     # --- producer / publisher threads --------------------------------------------------
 
     def _produce(self):
+        if self.replay and self.config.start_delay_s > 0:
+            self._wait_until(time.monotonic() + self.config.start_delay_s)
         self.source_status = 'streaming'
         try:
             while not self._stop.is_set():

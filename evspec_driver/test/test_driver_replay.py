@@ -79,6 +79,19 @@ def test_raw_backend_publishes_every_event_in_1ms_packets(ros, tmp_path):
     assert received['camera_info'][0].header.frame_id == 'evspec_camera_optical_frame'
 
 
+def test_start_delay_holds_the_replay_back_until_subscribers_connect(ros, tmp_path):
+    import time
+    events = synthetic_events(count=5_000, span_us=5_000)
+    path = write_raw(tmp_path / 'synthetic.raw', events)
+    _, received = listen(ros)
+    started = time.monotonic()
+    node = driver(ros, backend='raw', input_path=str(path), realtime=False, start_delay_s=1.0)
+    ros.spin_until(lambda: False, 0.5)
+    assert node.counters['packets'] == 0 and not received['events']
+    assert ros.spin_until(all_published(node, received, events.size), 20.0)
+    assert time.monotonic() - started >= 1.0
+
+
 @pytest.mark.skipif(not (SHARED / 'evt2_sample.raw').exists(),
                     reason='../shared/data/prophesee not present')
 def test_raw_backend_transcodes_the_real_gen3_evt2_recording(ros):

@@ -339,7 +339,8 @@ def _bag_truth(bag):
     from evspec_driver.core.bags import BagReader, deserialize
     truth = {}
     with BagReader(bag) as reader:
-        names = [t.name for t in reader.topics() if t.name.startswith('/ground_truth/')]
+        names = [t.name for t in reader.topics()
+                 if t.name in ('/ground_truth/depth', '/ground_truth/labels', '/ground_truth/lit')]
         duration_s = (reader.end_time_ns - reader.start_time_ns) / 1e9
         for topic, msgtype, _, cdr in reader.messages(topics=names):
             msg = deserialize(cdr, msgtype)
@@ -377,16 +378,18 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         expected_s = args.scan_seconds + 12.0
     else:
         truth_depth, truth_labels, lit, expected_s = _bag_truth(args.bag)
+        # started last, after the other nodes report; the delay lets DDS match them first
         driver = {'backend': 'bag', 'input_path': str(Path(args.bag).resolve()),
-                  'rate': args.rate, 'loop': False}
+                  'rate': args.rate, 'loop': False, 'start_delay_s': 2.0}
         expected_s = expected_s / args.rate
     # generous timeouts: on a loaded 2-core machine the rig simulation runs slower than real time
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
-    nodes = {'driver_node': driver, 'depth_node': {}, 'spectral_node': spectral}
+    nodes = {'depth_node': {}, 'spectral_node': spectral}
     if not chart:
         nodes['segmentation_node'] = {'sync_tolerance_s': 2.0 if live else 60.0,
                                       'stream_timeout_s': 600.0}
+    nodes['driver_node'] = driver
     topics = list(OUTPUT_TOPICS) + ([] if live else ['depth/points'])
     processes = {'bag_record': subprocess.Popen(
         [_executable('evspec_driver', 'bag_record'), '--out', str(bag_out), '--topics', *topics],
@@ -396,9 +399,13 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     t_start = time.monotonic()
     ok = True
     try:
-        for exe, params in nodes.items():
-            processes[exe] = _start(NODE_NAMES[exe], exe, params, env, log_dir)
         expected = {NODE_NAMES[e] for e in nodes}
+        consumers = expected - {'evspec_driver'}
+        for exe, params in nodes.items():
+            if exe == 'driver_node':   # the source last: nothing it sends is missed
+                _wait(lambda: consumers <= observer.reporting(), args.startup_timeout_s,
+                      progress, lambda: 0.01, lambda: f'{name}: starting nodes')
+            processes[exe] = _start(NODE_NAMES[exe], exe, params, env, log_dir)
         up = _wait(lambda: expected <= observer.reporting(), args.startup_timeout_s, progress,
                    lambda: 0.02, lambda: f'{name}: starting nodes '
                    f'({len(observer.reporting() & expected)}/{len(expected)} reporting)')
