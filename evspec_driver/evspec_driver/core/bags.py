@@ -110,15 +110,30 @@ class BagWriter:
 
     Use as a context manager; ``add_topic`` before ``write``. Message definitions are
     embedded from :func:`typestore`, so Foxglove and ``ros2 bag play`` need no local types.
+
+    ``compression``: ``None`` (plain MCAP chunks) or ``'zstd'``: MCAP chunks compressed with
+    zstd inside the .mcap — what ``ros2 bag record --storage-preset-profile zstd_fast``
+    writes. It is storage-level compression, so metadata.yaml keeps ``compression_format``
+    and ``compression_mode`` empty; rosbag2's mcap plugin, Foxglove, ``mcap`` and
+    :class:`BagReader` read such files directly.
     """
 
-    def __init__(self, path):
+    COMPRESSIONS = (None, 'zstd')
+
+    def __init__(self, path, compression=None):
         from rosbags.rosbag2 import StoragePlugin, Writer
         self.path = Path(path)
+        if compression not in self.COMPRESSIONS:
+            raise BagError(f'{self.path}: compression must be one of {self.COMPRESSIONS}, '
+                           f'got {compression!r}')
         if self.path.exists():
             raise BagError(f'{self.path}: already exists; choose a new bag folder')
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compression == 'zstd':
+            from rosbags.rosbag2 import CompressionFormat, CompressionMode
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self.compression = compression
         self._connections = {}
         self.counts = {}
         self.bytes_written = 0

@@ -253,13 +253,20 @@ class SweepAssembler:
             return
         if flash.pixels:
             pixels = np.concatenate(flash.pixels)
-            # +1 per pixel that fired at least once (a scratch mask: no sort, ~1 ms at VGA)
-            self._seen[pixels] = True
-            step.fired += self._seen
-            self._seen[pixels] = False
-            if step.on_counts is not None:
-                step.on_counts += np.bincount(pixels, minlength=step.on_counts.size).astype(
-                    np.uint32)
+            if pixels.size * 16 < step.fired.size:
+                # a small flash (a sensor window, a dark scene): touch only its pixels
+                fired_pixels, counts = np.unique(pixels, return_counts=True)
+                step.fired[fired_pixels] += 1
+                if step.on_counts is not None:
+                    step.on_counts[fired_pixels] += counts.astype(np.uint32)
+            else:
+                # +1 per pixel that fired at least once (a scratch mask: no sort, ~1 ms at VGA)
+                self._seen[pixels] = True
+                step.fired += self._seen
+                self._seen[pixels] = False
+                if step.on_counts is not None:
+                    step.on_counts += np.bincount(pixels, minlength=step.on_counts.size).astype(
+                        np.uint32)
         step.flashes += 1
         step.on_events += flash.events
         if step.first_us < 0:

@@ -108,6 +108,11 @@ def estimate_threshold(levels, flashes, fired, sweep_bias, shape):
     h = hardness(h_levels, sweep_bias)
     order = np.argsort(h)
     h, n_flashes, n_fired = h[order], n_flashes[order], n_fired[order]
+    n_total = n_fired.shape[1]
+    # A pixel that never fired has boundary 0 (NO_RESPONSE) whatever the levels: estimate
+    # only the others (a sensor window or a dark scene leaves most of the frame silent).
+    active = np.flatnonzero(n_fired.any(axis=0))
+    n_fired = n_fired[:, active]
     n_levels, n_pixels = n_fired.shape
     fraction = n_fired / n_flashes[:, None].astype(np.float32)
     # boundary j: fires at levels < j, not at levels >= j; cost = flashes contradicting it
@@ -128,10 +133,16 @@ def estimate_threshold(levels, flashes, fired, sweep_bias, shape):
     status[boundary == n_levels] = SATURATED
     no_response = boundary == 0
     status[no_response] = NO_RESPONSE
-    level = level_from_hardness(h_hat, sweep_bias).astype(np.float32)
-    level[no_response] = np.nan
+    level_active = level_from_hardness(h_hat, sweep_bias).astype(np.float32)
+    level_active[no_response] = np.nan
+    level = np.full(n_total, np.nan, np.float32)
+    level[active] = level_active
+    highest_step = np.full(n_total, -1, np.int16)
+    highest_step[active] = boundary - 1
+    status_all = np.full(n_total, NO_RESPONSE, np.uint8)
+    status_all[active] = status
     return ThresholdEstimate(level=level.reshape(shape),
-                             highest_step=(boundary - 1).astype(np.int16).reshape(shape),
-                             status=status.reshape(shape),
+                             highest_step=highest_step.reshape(shape),
+                             status=status_all.reshape(shape),
                              levels=level_from_hardness(h, sweep_bias).astype(np.int64),
                              flashes=n_flashes.astype(np.int64))
