@@ -237,7 +237,7 @@ class RecordingRig:
 
 
 def _image_record(stamp_ns, array, encoding):
-    """A rosbags ``sensor_msgs/msg/Image`` of an (H, W[, C]) array (little endian)."""
+    """Build a rosbags ``sensor_msgs/msg/Image`` of an (H, W[, C]) array (little endian)."""
     from evspec_driver.core.bags import typestore
     store = typestore()
     array = np.ascontiguousarray(array)
@@ -334,7 +334,7 @@ class LabConfig:
 
 
 def canopy_distance(seed):
-    """The scene distance the segmentation dataset draws for ``seed`` [m]."""
+    """Return the scene distance the segmentation dataset draws for ``seed`` [m]."""
     from evspec_segmentation.core.dataset import paper_split
     for spec in sum(paper_split(), []):
         if spec.seed == seed:

@@ -233,8 +233,8 @@ def test_canopy_rig_state_describes_the_rgb_sweep():
     assert [s.sweep_step for s in steps] == list(range(30)) * 3
     assert all(s.projector_mode == PROJECTOR_FLASH and s.biases['bias_fo'] == 1800 and
                s.biases['bias_diff_on'] == 1800 for s in steps)
-    assert {s.band_name: s.wavelength_nm for s in steps} == {'R': 638.0, 'G': 520.0,
-                                                            'B': 450.0}
+    wavelengths = {s.band_name: s.wavelength_nm for s in steps}
+    assert wavelengths == {'R': 638.0, 'G': 520.0, 'B': 450.0}
     # two flashes (triggers) per step, none straddling a change
     edges = [s.effective_time_us for s in steps] + [states[-1].effective_time_us]
     per_step = np.histogram(rec.triggers, bins=np.array(edges) - 0.5)[0]
@@ -319,5 +319,6 @@ def test_generator_reproduces_the_canopy_bag_byte_for_byte(tmp_path):
 
 
 def test_generator_script_is_lint_clean():
-    from evspec_driver.testing import flake8_errors
+    from evspec_driver.testing import flake8_errors, pep257_errors
     assert flake8_errors(BAGS) == []
+    assert pep257_errors(BAGS) == 0

@@ -83,7 +83,7 @@ def replay_bag(name, rig, sweep_ids=None):
 
 
 def truth_at(truth, topic, time_us):
-    """The ground truth image of ``topic`` in force at sensor time ``time_us``."""
+    """Return the ground truth image of ``topic`` in force at sensor time ``time_us``."""
     return [a for t, name, a in truth if name == topic and t <= time_us][-1]
 
 
