@@ -23,5 +23,6 @@ evspec_depth:
     queue_size: 2
     organized_cloud: true
     publish_points: true
+    skip_when_behind: true          # false on bag replay: process every scan
     event_camera_topic: event_camera/events
     backend: ''

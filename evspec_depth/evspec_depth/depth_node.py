@@ -68,6 +68,7 @@ class NodeConfig:
     queue_size: int
     organized_cloud: bool
     publish_points: bool
+    skip_when_behind: bool
     event_camera_topic: str
     backend: str
 
@@ -96,6 +97,8 @@ class DepthNode(Node):
                                   nominal_depth_m=self.node_config.nominal_depth_m)
         self.decoder = PacketDecoder(self.width, self.height)
         self.geometry = self.stream.estimator.geometry
+        # load the kernels now, not on the first scan (which would back the stream up)
+        self.stream.estimator.warm_up()
         self.frame_id = self.node_config.frame_id or cam.frame_id or \
             'evspec_camera_optical_frame'
         self.counters = collections.Counter()
@@ -200,6 +203,10 @@ class DepthNode(Node):
                                          read_only=True),
             publish_points=declare_bool(self, 'publish_points', True,
                                         'publish depth/points', read_only=True),
+            skip_when_behind=declare_bool(self, 'skip_when_behind', True,
+                                          'skip a completed scan when newer data waits '
+                                          '(bounded latency live); false: every scan (bag '
+                                          'replay)', read_only=True),
             event_camera_topic=declare_str(self, 'event_camera_topic', 'event_camera/events',
                                            'event_camera_msgs/EventPacket topic (used when '
                                            'that package is importable; empty = off)',
@@ -348,7 +355,8 @@ class DepthNode(Node):
                     self._ingest(*packet)
                     continue
                 scan = self._queue.popleft()
-                if len(self._intake) > SKIP_BACKLOG_PACKETS and scan.events.size:
+                if self.node_config.skip_when_behind and scan.events.size and \
+                        len(self._intake) > SKIP_BACKLOG_PACKETS:
                     self.counters['dropped_scans'] += 1     # a newer scan is on its way
                     continue
                 self._process(scan)

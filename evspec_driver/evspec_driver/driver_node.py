@@ -40,6 +40,7 @@ from evspec_msgs.srv import GetBiases, SetBias, SetProjector
 
 BACKENDS = ('sim', 'raw', 'bag')
 MODE_BY_NAME = {'off': PROJECTOR_OFF, 'scan': PROJECTOR_SCAN, 'flash': PROJECTOR_FLASH}
+WAIT_FOR_SUBSCRIBERS_S = 60.0   # longest wait for wait_for_subscribers [s]
 MAX_LATE_S = 0.25  # a source this far behind real time is re-anchored (counted)
 
 
@@ -58,6 +59,7 @@ class DriverConfig:
     rate: float
     loop: bool
     start_delay_s: float
+    wait_for_subscribers: int
     packet_time_us: int
     max_packet_events: int
     queue_limit: int
@@ -147,6 +149,11 @@ class DriverNode(Node):
                                         'raw / bag replay: wait this long before the first '
                                         'packet so subscribers can connect [s]',
                                         read_only=True),
+            wait_for_subscribers=declare_int(self, 'wait_for_subscribers', 0, 0, 64,
+                                             'raw / bag replay: start once this many '
+                                             'subscribers of events are matched (at most '
+                                             '60 s), then wait start_delay_s',
+                                             read_only=True),
             packet_time_us=declare_int(self, 'packet_time_us', 1000, 50, 100000,
                                        'close a packet after this much sensor time [us]',
                                        read_only=True),
@@ -212,6 +219,15 @@ class DriverNode(Node):
     # --- producer / publisher threads --------------------------------------------------
 
     def _produce(self):
+        wanted = self.config.wait_for_subscribers if self.replay else 0
+        deadline = time.monotonic() + WAIT_FOR_SUBSCRIBERS_S
+        while wanted and not self._stop.is_set() and time.monotonic() < deadline and \
+                self._events_pub.get_subscription_count() < wanted:
+            time.sleep(0.05)
+        if wanted and self._events_pub.get_subscription_count() < wanted:
+            self.get_logger().warning(f'replay starts with '
+                                      f'{self._events_pub.get_subscription_count()} of '
+                                      f'{wanted} subscribers after {WAIT_FOR_SUBSCRIBERS_S:g} s')
         if self.replay and self.config.start_delay_s > 0:
             self._wait_until(time.monotonic() + self.config.start_delay_s)
         self.source_status = 'streaming'

@@ -79,6 +79,18 @@ def test_raw_backend_publishes_every_event_in_1ms_packets(ros, tmp_path):
     assert received['camera_info'][0].header.frame_id == 'evspec_camera_optical_frame'
 
 
+def test_replay_waits_for_its_subscribers(ros, tmp_path):
+    events = synthetic_events(count=5_000, span_us=5_000)
+    path = write_raw(tmp_path / 'synthetic.raw', events)
+    node = driver(ros, backend='raw', input_path=str(path), realtime=False,
+                  wait_for_subscribers=1)
+    ros.spin_until(lambda: False, 0.5)
+    assert node.counters['packets'] == 0
+    _, received = listen(ros)
+    assert ros.spin_until(all_published(node, received, events.size), 20.0)
+    assert received['events'][0].seq == 0
+
+
 def test_start_delay_holds_the_replay_back_until_subscribers_connect(ros, tmp_path):
     import time
     events = synthetic_events(count=5_000, span_us=5_000)

@@ -138,6 +138,7 @@ class SpectralNode(Node):
         self._time_offset_us = None
         self._last_decoded_us = None
         self._last_seq = None
+        self._last_packet_stamp = None   # header stamp of the latest event packet
 
         self._cube_pub = self.create_publisher(MultispectralCube, 'spectral/cube',
                                                reliable_qos(2))
@@ -359,6 +360,7 @@ class SpectralNode(Node):
             if gap:
                 self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
             self._last_seq = int(msg.seq)
+            self._last_packet_stamp = msg.header.stamp
             if msg.header.frame_id:
                 self.frame_id = msg.header.frame_id
             run = self.run
@@ -485,10 +487,16 @@ class SpectralNode(Node):
         self.counters['replay_sweeps'] += 1
         self.get_logger().info(f'replayed sweep: {len(goal.bands)} bands, {goal.sweep_bias} '
                                f'{goal.method_name}, {merged.flash_count()} flashes')
-        self.build_and_publish(merged, goal, band_info, lambda stamp, error: None)
+        # stamped with the recording's time (the last packet's header), like depth/image,
+        # so that consumers pair the cube with depth images of the same recording
+        self.build_and_publish(merged, goal, band_info, lambda stamp, error: None,
+                               stamp=self._last_packet_stamp)
 
-    def build_and_publish(self, assembler, goal, band_info, done):
-        """Build the cube in a worker thread, publish it, then call ``done(stamp, error)``."""
+    def build_and_publish(self, assembler, goal, band_info, done, stamp=None):
+        """Build the cube in a worker thread, publish it, then call ``done(stamp, error)``.
+
+        ``stamp``: header stamp of the outputs (default: the node clock when built).
+        """
         reference = self.reference
         colour = self.colour_calibration
         stage = self.config.cube_stage
@@ -499,14 +507,14 @@ class SpectralNode(Node):
         def work():
             try:
                 cube = build_cube(assembler, goal, band_info, reference, colour, stage, cpd)
-                stamp = self.get_clock().now().to_msg()
-                self._cube_pub.publish(cube_msg(cube, stamp, frame_id))
+                out_stamp = stamp if stamp is not None else self.get_clock().now().to_msg()
+                self._cube_pub.publish(cube_msg(cube, out_stamp, frame_id))
                 picks = rgb_band_indices(cube.wavelengths_nm)
                 if picks is not None:
-                    self._rgb_pub.publish(rgb_image_msg(srgb8(cube, picks, exposure), stamp,
+                    self._rgb_pub.publish(rgb_image_msg(srgb8(cube, picks, exposure), out_stamp,
                                                         frame_id))
                 self.counters['cubes'] += 1
-                done(stamp, None)
+                done(out_stamp, None)
             except SweepError as error:
                 done(None, error)
             except Exception as error:  # report, never kill the node

@@ -187,6 +187,32 @@ class DepthEstimator:
                               self.geometry.height, c.time_statistic, c.cluster_us,
                               self.backend)
 
+    def warm_up(self, depth_m=1.0, near_m=0.6):
+        """Run every stage once on a synthetic scan so the first real scan is not slow.
+
+        The numba kernels load (or compile) on their first call — hundreds of ms that a
+        node would otherwise spend on its first scan while packets pile up. The scan: ON
+        events at the exact beam times of a frontal plane at ``depth_m`` with a nearer
+        patch at ``near_m`` (a second depth layer). Returns the :class:`DepthResult`.
+        """
+        from evspec_driver.core.events import EVENT_DTYPE
+        calib = self.calibration
+        rays = cal.pixel_rays(calib.camera)
+        rays = rays / rays[..., 2:3]
+        near = np.zeros(rays.shape[:2], bool)
+        h, w = near.shape
+        near[h // 3:h // 2, w // 3:2 * w // 3] = True
+        z = np.where(near, near_m, depth_m)[..., None]
+        line, sample = cal.project_to_projector(calib, rays * z)
+        t_us = cal.scan_time_us(calib.scan, line, sample) + self.prior.offset_us + 2.0
+        ok = np.isfinite(t_us) & (t_us >= 0) & (t_us < self.scan_window_us)
+        y, x = np.nonzero(ok)
+        order = np.argsort(t_us[ok], kind='stable')
+        events = np.zeros(order.size, EVENT_DTYPE)
+        events['t'] = np.round(t_us[ok][order]).astype(events['t'].dtype)
+        events['x'], events['y'], events['p'] = x[order], y[order], 1
+        return self.depth_from_events(events, 0)
+
     def depth_from_events(self, events, origin_us, time_offset_us=0.0, power=1.0):
         """Return the :class:`DepthResult` of ``events`` (``EVENT_DTYPE``) of one scan.
 

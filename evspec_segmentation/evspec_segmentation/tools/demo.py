@@ -319,14 +319,14 @@ def _number(text):
         return text
 
 
-def _rates(observer):
+def _rates(observer, live):
     with observer.lock:
         times = list(observer.depth_times)
         latency = sorted(observer.depth_latency_ms)
     out = {'depth_images': len(times)}
     if len(times) > 1 and times[-1] > times[0]:
         out['depth_images_per_s'] = round((len(times) - 1) / (times[-1] - times[0]), 2)
-    if latency:
+    if latency and live:    # on replay the stamps are the recording's times
         out['depth_receive_minus_stamp_ms_median'] = round(latency[len(latency) // 2], 2)
         out['depth_receive_minus_stamp_ms_p95'] = round(latency[int(0.95 * (len(latency) - 1))],
                                                         2)
@@ -380,12 +380,14 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         truth_depth, truth_labels, lit, expected_s = _bag_truth(args.bag)
         # started last, after the other nodes report; the delay lets DDS match them first
         driver = {'backend': 'bag', 'input_path': str(Path(args.bag).resolve()),
-                  'rate': args.rate, 'loop': False, 'start_delay_s': 2.0}
+                  'rate': args.rate, 'loop': False, 'wait_for_subscribers': 2,
+                  'start_delay_s': 1.0}
         expected_s = expected_s / args.rate
     # generous timeouts: on a loaded 2-core machine the rig simulation runs slower than real time
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
-    nodes = {'depth_node': {}, 'spectral_node': spectral}
+    nodes = {'depth_node': {} if live else {'skip_when_behind': False},
+             'spectral_node': spectral}
     if not chart:
         nodes['segmentation_node'] = {'sync_tolerance_s': 2.0 if live else 60.0,
                                       'stream_timeout_s': 600.0}
@@ -451,9 +453,12 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         summary['seconds'] = round(time.monotonic() - t_start, 1)
         depth, rgb, written = _write_outputs(observer, out, calibration, prefix)
         summary['outputs'] = written
-        summary['rates'] = _rates(observer)
+        summary['rates'] = _rates(observer, live)
         summary['nodes'] = _node_figures(observer)
         summary['depth_vs_ground_truth'] = _depth_scores(depth, truth_depth, lit)
+        if truth_labels is not None and not chart:   # the canopy itself (leaves, branches)
+            summary['depth_vs_ground_truth_foreground'] = _depth_scores(
+                depth, truth_depth, lit & (truth_labels > 0))
         if chart:
             summary['chart_delta_e'] = _chart_scores(observer, scene)
         else:
