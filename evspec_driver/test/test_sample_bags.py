@@ -309,13 +309,40 @@ def _generator():
     return module
 
 
-def test_generator_reproduces_the_canopy_bag_byte_for_byte(tmp_path):
+def _stream_summary(bag):
+    """Per topic: message count; rig_state / ground truth exactly; events in total."""
+    from evspec_driver.core.packets import evt3_event_count
+    out = {'events': 0, 'exact': {}}
+    with BagReader(bag) as reader:
+        out['counts'] = {t.name: t.count for t in reader.topics()}
+        for topic, msgtype, timestamp, cdr in reader.messages():
+            if topic == '/events':
+                msg = deserialize(cdr, msgtype)
+                out['events'] += evt3_event_count(np.asarray(msg.events).view('<u2'))[0]
+            elif topic in ('/rig_state', '/ground_truth/labels', '/camera_info'):
+                out['exact'].setdefault(topic, []).append((timestamp, bytes(cdr)))
+    return out
+
+
+def test_generator_reproduces_the_canopy_bag(tmp_path):
+    """Byte for byte on the machines the bag was made on; message for message elsewhere.
+
+    Another CPU may round Open3D's ray casting or a numba kernel differently in the last
+    bit, moving a handful of events: then the rig states, labels and camera info must be
+    identical and the event count within 0.1 %.
+    """
     info = _generator().generate('masoala_canopy', tmp_path)
-    for file in ('masoala_canopy.mcap', 'metadata.yaml'):
-        made = hashlib.sha256((tmp_path / 'masoala_canopy' / file).read_bytes()).hexdigest()
-        committed = hashlib.sha256((BAGS / 'masoala_canopy' / file).read_bytes()).hexdigest()
-        assert made == committed, f'{file}: regenerated bag differs from the committed one'
+    made, committed = tmp_path / 'masoala_canopy', BAGS / 'masoala_canopy'
     assert info['counts'] == {t: i.count for t, i in recording('masoala_canopy').topics.items()}
+    same = all(hashlib.sha256((made / f).read_bytes()).digest() ==
+               hashlib.sha256((committed / f).read_bytes()).digest()
+               for f in ('masoala_canopy.mcap', 'metadata.yaml'))
+    if same:
+        return
+    ours, theirs = _stream_summary(made), _stream_summary(committed)
+    assert ours['counts'] == theirs['counts']
+    assert ours['exact'] == theirs['exact'], 'rig_state / labels / camera_info differ'
+    assert abs(ours['events'] - theirs['events']) <= 1e-3 * theirs['events']
 
 
 def test_generator_script_is_lint_clean():
