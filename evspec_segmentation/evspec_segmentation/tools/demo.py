@@ -176,7 +176,7 @@ class Observer:
 
         self.sweep_client.send_goal_async(goal, feedback_callback=feedback).add_done_callback(
             on_goal)
-        if not accepted.wait(timeout_s) or not holder['handle'].accepted:
+        if not accepted.wait(timeout_s) or 'result' not in holder:
             raise RuntimeError('spectral_node did not accept the sweep goal')
         return holder['result']
 
@@ -443,12 +443,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
             _wait(lambda: observer.diag('evspec_driver', '_message') == 'source finished',
                   expected_s + 60, progress, elapsed_fraction(expected_s), stage)
         _wait(lambda: observer.count('rgb') > 0, 60, progress, lambda: 0.95, stage)
-        if not chart:
-            # labels of the colour image (the first pairing after the sweep)
-            rgb_count = observer.count('labels')
-            _wait(lambda: observer.count('labels') > 0 and
-                  (not live or observer.count('labels') > rgb_count or rgb_count > 0), 60,
-                  progress, lambda: 0.97, stage)
+        if not chart:   # labels exist only once a colour image came (after the sweep)
+            _wait(lambda: observer.count('labels') > 0, 60, progress, lambda: 0.97, stage)
         time.sleep(1.2)  # one more diagnostics period of every node
         summary['seconds'] = round(time.monotonic() - t_start, 1)
         depth, rgb, written = _write_outputs(observer, out, calibration, prefix)
