@@ -17,7 +17,7 @@ an observer node in this process, in two phases:
 bag_record records every output topic into ``OUT/output_bag`` (rosbag2 MCAP; Foxglove opens
 it). Written to ``OUT`` (default ``out/``): ``depth.png`` (TURBO, black = none),
 ``cloud.ply`` (points coloured by ``spectral/rgb``), ``rgb.png``, ``labels.png``,
-``overlay.png``, ``chart/{depth,rgb}.png``, ``chart/cloud.ply`` and ``summary.json``:
+``overlay.png``, ``montage.png`` (colour | depth | overlay), ``chart/{depth,rgb}.png``, ``chart/cloud.ply`` and ``summary.json``:
 scans/s, latencies (the nodes' own diagnostics and receive − stamp here), depth error and
 fill against the ground truth (the recording's ``ground_truth/*`` topics, or the rig's
 render when live), IoU per class, chart ΔE. A progress bar runs on stderr. The last stdout
@@ -255,9 +255,16 @@ def _write_outputs(observer, out, calibration, prefix=''):
         labels = _image(labels_msg).astype(np.uint8)
         _write_png(out / f'{prefix}labels.png', OVERLAY_COLOURS[np.minimum(labels, 2)])
         written['labels_png'] = str(out / f'{prefix}labels.png')
+    overlay = None
     if overlay_msg is not None:
-        _write_png(out / f'{prefix}overlay.png', _image(overlay_msg).astype(np.uint8))
+        overlay = _image(overlay_msg).astype(np.uint8)
+        _write_png(out / f'{prefix}overlay.png', overlay)
         written['overlay_png'] = str(out / f'{prefix}overlay.png')
+    panels = [p for p in (rgb, io.depth_colormap(depth)[..., ::-1] if depth is not None
+                          else None, overlay) if p is not None]
+    if len({p.shape for p in panels}) == 1 and panels:
+        _write_png(out / f'{prefix}montage.png', np.hstack(panels))
+        written['montage_png'] = str(out / f'{prefix}montage.png')
     return depth, rgb, written
 
 
