@@ -59,6 +59,11 @@ def _stamp_s(header):
     return header.stamp.sec + 1e-9 * header.stamp.nanosec
 
 
+def _weight(value):
+    """Node parameter → classifier override: a negative weight means the model's own."""
+    return None if value < 0 else float(value)
+
+
 class SegmentationNode(Node):
     """Fuses an RGB image and a depth image into a per-pixel material label map."""
 
@@ -67,7 +72,8 @@ class SegmentationNode(Node):
         self.config = self._declare_parameters()
         path = self.config.model or str(shipped_model_path('rgbd'))
         try:
-            self.classifier = SegmentClassifier(path, depth_weight=self.config.depth_weight)
+            self.classifier = SegmentClassifier(path,
+                                                depth_weight=_weight(self.config.depth_weight))
         except ModelError as error:
             raise ValueError(f"parameter 'model': {error}") from None
         self.counters = collections.Counter()
@@ -114,9 +120,10 @@ class SegmentationNode(Node):
             sync_tolerance_s=declare_float(self, 'sync_tolerance_s', 0.5, 0.0, 60.0,
                                            'largest stamp difference of a paired RGB and '
                                            'depth image [s]'),
-            depth_weight=declare_float(self, 'depth_weight', 2.0, 0.0, 100.0,
+            depth_weight=declare_float(self, 'depth_weight', -1.0, -1.0, 100.0,
                                        'weight of depth against colour in the graph '
-                                       'segmentation [1/m]'),
+                                       'segmentation [1/m]; -1 = the value the model was '
+                                       'trained with'),
             overlay_alpha=declare_float(self, 'overlay_alpha', 0.5, 0.0, 1.0,
                                         'share of the label colour in segmentation/overlay '
                                         '[1]'),
@@ -135,9 +142,10 @@ class SegmentationNode(Node):
 
     def _validate_parameters(self, parameters):
         for p in parameters:
-            if p.name == 'depth_weight' and not p.value >= 0.0:
+            if p.name == 'depth_weight' and not (p.value >= 0.0 or p.value == -1.0):
                 return SetParametersResult(successful=False,
-                                           reason='depth_weight must be in [0, 100] [1/m]')
+                                           reason='depth_weight must be -1 (the model\'s) or '
+                                                  'in [0, 100] [1/m]')
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters):
@@ -150,7 +158,7 @@ class SegmentationNode(Node):
                 self._pairer.tolerance_s = float(values['sync_tolerance_s'])
             if 'depth_weight' in values:
                 self.classifier = SegmentClassifier(self.classifier.model,
-                                                    depth_weight=values['depth_weight'])
+                                                    depth_weight=_weight(values['depth_weight']))
 
     # ------------------------------------------------------------------ callbacks
 

@@ -17,10 +17,11 @@ an observer node in this process, in two phases:
 bag_record records every output topic into ``OUT/output_bag`` (rosbag2 MCAP; Foxglove opens
 it). Written to ``OUT`` (default ``out/``): ``depth.png`` (TURBO, black = none),
 ``cloud.ply`` (points coloured by ``spectral/rgb``), ``rgb.png``, ``labels.png``,
-``overlay.png``, ``montage.png`` (colour | depth | overlay), ``chart/{depth,rgb}.png``, ``chart/cloud.ply`` and ``summary.json``:
-scans/s, latencies (the nodes' own diagnostics and receive − stamp here), depth error and
-fill against the ground truth (the recording's ``ground_truth/*`` topics, or the rig's
-render when live), IoU per class, chart ΔE. A progress bar runs on stderr. The last stdout
+``overlay.png``, ``montage.png`` (colour | depth | overlay), ``chart/{depth,rgb}.png``,
+``chart/cloud.ply`` and ``summary.json``: scans/s, latencies (the nodes' own diagnostics
+and receive − stamp here), depth error and fill against the ground truth (the
+recording's ``ground_truth/*`` topics, or the rig's render when live), IoU per class,
+chart ΔE. A progress bar runs on stderr. The last stdout
 line is the summary JSON; exit 0 when every stage produced its output.
 """
 
