@@ -324,9 +324,9 @@ SPECTRAL_ENTRY_POINT = ('evspec_spectral.core', 'rgb_from_rig')
 """The adapter point of the colour input: ``evspec_spectral.core.rgb_from_rig(rig) -> (H,
 W, 3) uint8``, which should run an R, G, B threshold sweep on the virtual rig (bias steps ×
 flashes per band, through the spectral core's sweep assembly and threshold estimate) and
-return what ``spectral_node`` publishes on ``spectral/rgb``. Until it exists the colour
-comes from :class:`PhysicalSource`. (Depth already goes through ``evspec_depth``:
-:func:`depth_from_rig_events`.)"""
+return what ``spectral_node`` publishes on ``spectral/rgb`` (it does; where the package
+cannot be imported the colour comes from :class:`PhysicalSource`). Depth goes through
+``evspec_depth``: :func:`depth_from_rig_events`."""
 
 
 def pipeline_status():
