@@ -9,8 +9,14 @@ Conventions (also in the README):
 - ``fill_rate``: evaluation pixels with a depth / evaluation pixels;
 - ``rmse_cm``: RMS point-to-mesh distance of the estimated points after rigid ICP
   (Open3D, point-to-plane, to the ground-truth points of the evaluation pixels, 2 cm
-  correspondence radius); ``rmse_unaligned_cm``: the same without ICP; ``depth_rmse_cm``:
-  RMS of the per-pixel depth error ``Z − Z_gt`` (no alignment);
+  correspondence radius), **bounded** (:func:`icp_transform`): one iteration at a time,
+  the total motion (about the points' centroid) at most ``ICP_MAX_TRANSLATION_M`` (5 mm)
+  and ``ICP_MAX_ROTATION_DEG``
+  (1°), stopped when the point-to-mesh RMS stops falling, and the reported transform is
+  the iterate (identity included) with the lowest point-to-mesh RMS — so ``rmse_cm`` is
+  never above ``rmse_unaligned_cm`` and ICP cannot slide along a thin structure's null
+  space (a cylinder's axis); ``rmse_unaligned_cm``: the same without ICP;
+  ``depth_rmse_cm``: RMS of the per-pixel depth error ``Z − Z_gt`` (no alignment);
 - ``chamfer_cm``: the **mean of the two directed mean nearest-neighbour distances**
   (estimate → ground-truth points, ground-truth points → estimate) after ICP;
   ``chamfer_unaligned_cm`` without;
@@ -24,6 +30,8 @@ import numpy as np
 THIN_KERNEL_PX = 5
 COMPLETENESS_TOLERANCE_M = 0.01
 ICP_RADIUS_M = 0.02
+ICP_MAX_TRANSLATION_M = 0.005
+ICP_MAX_ROTATION_DEG = 1.0
 
 
 def thin_structure_mask(object_mask, kernel_px=THIN_KERNEL_PX):
@@ -43,17 +51,102 @@ def _cloud(points, normals=None):
     return pc
 
 
-def icp_transform(points, gt_points, gt_normals, radius_m=ICP_RADIUS_M, iterations=30):
-    """Rigid transform (4, 4) aligning ``points`` to the ground truth (point-to-plane ICP)."""
+def icp_transform(points, gt_points, gt_normals, radius_m=ICP_RADIUS_M, iterations=30,
+                  raycaster=None, max_translation_m=ICP_MAX_TRANSLATION_M,
+                  max_rotation_deg=ICP_MAX_ROTATION_DEG, info=None):
+    """Rigid transform (4, 4) aligning ``points`` to the ground truth (bounded ICP).
+
+    Point-to-plane ICP (Open3D), one iteration at a time from the identity. Motion is
+    measured about the points' centroid: its displacement and the rotation angle. An
+    iterate beyond ``max_translation_m`` [m] or ``max_rotation_deg`` [°] is cut back onto
+    the bound (the same fraction of its rotation and translation) and ends the iteration;
+    so does an iterate whose RMS distance does not fall by at least 0.1 %. The RMS is point-to-mesh with ``raycaster`` (the scene's
+    RaycastingScene), else to the nearest ground-truth point. Returns the iterate with the
+    lowest RMS, the identity included. ``info`` (dict, optional) receives
+    ``iterations``, ``stop`` (``converged`` / ``bound`` / ``max_iterations``) and the
+    RMS [m] before (``rms_start``) and after (``rms_end``).
+    """
     import open3d as o3d
+    info = {} if info is None else info
+    info.update(iterations=0, stop='too_few_points', rms_start=None, rms_end=None)
     if len(points) < 10 or len(gt_points) < 10:
         return np.eye(4)
+    points = np.asarray(points, np.float64)
     reg = o3d.pipelines.registration
-    result = reg.registration_icp(
-        _cloud(points), _cloud(gt_points, gt_normals), radius_m, np.eye(4),
-        reg.TransformationEstimationPointToPlane(),
-        reg.ICPConvergenceCriteria(max_iteration=iterations))
-    return np.asarray(result.transformation)
+    source = _cloud(points)
+    target = _cloud(gt_points, gt_normals)
+    estimation = reg.TransformationEstimationPointToPlane()
+    criteria = reg.ICPConvergenceCriteria(max_iteration=1)
+
+    def rms_of(transform):
+        moved = _apply(transform, points)
+        d = mesh_distances(raycaster, moved) if raycaster is not None \
+            else nearest_distances(moved, gt_points)
+        return _rms(d)
+
+    centroid = points.mean(axis=0)
+    best = current = np.eye(4)
+    best_rms = rms_of(best)
+    info.update(rms_start=best_rms, stop='max_iterations')
+    for i in range(int(iterations)):
+        step = np.asarray(reg.registration_icp(source, target, radius_m, current,
+                                               estimation, criteria).transformation)
+        bounded = _within_bounds(step, centroid, max_translation_m, max_rotation_deg)
+        if not bounded:
+            step = _clamped_step(current, step, centroid, max_translation_m,
+                                 max_rotation_deg)
+        info['iterations'] = i + 1
+        rms = rms_of(step)
+        falling = rms < best_rms * (1.0 - 1e-3)
+        if rms < best_rms:
+            best, best_rms = step, rms
+        if not bounded:
+            info['stop'] = 'bound'
+            break
+        if not falling:
+            info['stop'] = 'converged'
+            break
+        current = step
+    info['rms_end'] = best_rms
+    return best
+
+
+def _motion(transform, centroid):
+    """Return (displacement [m] of ``centroid``, rotation [°]) of a rigid transform."""
+    moved = transform[:3, :3] @ centroid + transform[:3, 3]
+    return float(np.linalg.norm(moved - centroid)), _rotation_deg(transform)
+
+
+def _within_bounds(transform, centroid, max_translation_m, max_rotation_deg):
+    shift, angle = _motion(transform, centroid)
+    return shift <= max_translation_m and angle <= max_rotation_deg
+
+
+def _clamped_step(current, step, centroid, max_translation_m, max_rotation_deg):
+    """The transform part way from ``current`` to ``step`` that ends on the bound."""
+    import cv2
+    delta = step @ np.linalg.inv(current)
+    rvec = cv2.Rodrigues(delta[:3, :3])[0].ravel()
+    lo, hi = 0.0, 1.0
+    for _ in range(20):                  # bisection on the fraction of the step
+        mid = 0.5 * (lo + hi)
+        part = np.eye(4)
+        part[:3, :3] = cv2.Rodrigues(rvec * mid)[0]
+        part[:3, 3] = delta[:3, 3] * mid
+        if _within_bounds(part @ current, centroid, max_translation_m, max_rotation_deg):
+            lo = mid
+        else:
+            hi = mid
+    part = np.eye(4)
+    part[:3, :3] = cv2.Rodrigues(rvec * lo)[0]
+    part[:3, 3] = delta[:3, 3] * lo
+    return part @ current
+
+
+def _rotation_deg(transform):
+    """Rotation angle [°] of a rigid transform (4, 4)."""
+    cos = (np.trace(transform[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def nearest_distances(source, target):
@@ -105,15 +198,24 @@ def evaluate(depth, gt_depth, gt_points, gt_normals, ray_x, ray_y, eval_mask, ra
     chamfer_raw = _chamfer(est, gt)
     out['chamfer_unaligned_cm'] = _scale(chamfer_raw)
     if align and len(est) >= 10:
-        transform = icp_transform(est, gt, gtn)
+        icp = {}
+        transform = icp_transform(est, gt, gtn, raycaster=raycaster, info=icp)
         aligned = _apply(transform, est)
         out['rmse_cm'] = _scale(_rms(mesh_distances(raycaster, aligned)))
         out['chamfer_cm'] = _scale(_chamfer(aligned, gt))
         out['icp_translation_mm'] = float(1e3 * np.linalg.norm(transform[:3, 3]))
+        out['icp_rotation_deg'] = _rotation_deg(transform)
+        out['icp_shift_mm'] = 1e3 * _motion(transform, est.mean(axis=0))[0]
+        out['icp_iterations'] = int(icp['iterations'])
+        out['icp_stop'] = icp['stop']
     else:
         out['rmse_cm'] = out['rmse_unaligned_cm']
         out['chamfer_cm'] = out['chamfer_unaligned_cm']
         out['icp_translation_mm'] = 0.0
+        out['icp_rotation_deg'] = 0.0
+        out['icp_shift_mm'] = 0.0
+        out['icp_iterations'] = 0
+        out['icp_stop'] = 'off'
     thin = thin_structure_mask(mask) if thin_mask is None else (thin_mask & mask)
     n_thin = int(np.count_nonzero(thin))
     if n_thin:
