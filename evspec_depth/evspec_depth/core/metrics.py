@@ -11,9 +11,9 @@ Conventions (also in the README):
   (Open3D, point-to-plane, to the ground-truth points of the evaluation pixels, 2 cm
   correspondence radius), **bounded** (:func:`icp_transform`): one iteration at a time,
   the total motion (about the points' centroid) at most ``ICP_MAX_TRANSLATION_M`` (5 mm)
-  and ``ICP_MAX_ROTATION_DEG``
-  (1°), stopped when the point-to-mesh RMS stops falling, and the reported transform is
-  the iterate (identity included) with the lowest point-to-mesh RMS — so ``rmse_cm`` is
+  and ``ICP_MAX_ROTATION_DEG`` (1°), stopped when the point-to-mesh RMS stops falling;
+  the reported transform is the iterate (identity included) with the lowest
+  point-to-mesh RMS — so ``rmse_cm`` is
   never above ``rmse_unaligned_cm`` and ICP cannot slide along a thin structure's null
   space (a cylinder's axis); ``rmse_unaligned_cm``: the same without ICP;
   ``depth_rmse_cm``: RMS of the per-pixel depth error ``Z − Z_gt`` (no alignment);
@@ -60,10 +60,11 @@ def icp_transform(points, gt_points, gt_normals, radius_m=ICP_RADIUS_M, iteratio
     measured about the points' centroid: its displacement and the rotation angle. An
     iterate beyond ``max_translation_m`` [m] or ``max_rotation_deg`` [°] is cut back onto
     the bound (the same fraction of its rotation and translation) and ends the iteration;
-    so does an iterate whose RMS distance does not fall by at least 0.1 %. The RMS is point-to-mesh with ``raycaster`` (the scene's
-    RaycastingScene), else to the nearest ground-truth point. Returns the iterate with the
-    lowest RMS, the identity included. ``info`` (dict, optional) receives
-    ``iterations``, ``stop`` (``converged`` / ``bound`` / ``max_iterations``) and the
+    so does an iterate whose RMS distance does not fall by at least 0.1 %. The RMS is
+    point-to-mesh with ``raycaster`` (the scene's RaycastingScene), else to the nearest
+    ground-truth point. Returns the iterate with the lowest RMS, the identity included.
+    ``info`` (dict, optional) receives ``iterations``, ``stop`` (``converged`` / ``bound``
+    / ``max_iterations``) and the
     RMS [m] before (``rms_start``) and after (``rms_end``).
     """
     import open3d as o3d
