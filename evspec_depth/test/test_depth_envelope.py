@@ -70,23 +70,41 @@ def test_envelope_numpy_and_numba_agree(estimator):
     line[noisy] += rng.integers(0, 5, np.count_nonzero(noisy)).astype(np.int32)
     v, u = np.nonzero(true >= 0)
     depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    assert se.line_depth_monotonicity(g) != 0         # the portable rig takes the shortcut
     out = {}
-    for backend in BACKENDS:
+    for backend, monotone in (('numpy', None), ('numba', None), ('numba_exact', 0)):
         lc, dc = line.copy(), depth.copy()
-        n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend)
+        n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend[:5],
+                                 monotone=monotone)
         out[backend] = (n, lc, dc)
-    assert out['numpy'][0] == out['numba'][0] > 0
-    np.testing.assert_array_equal(out['numpy'][1], out['numba'][1])
-    np.testing.assert_allclose(out['numpy'][2], out['numba'][2], rtol=1e-6, equal_nan=True)
+    for other in ('numba', 'numba_exact'):
+        assert out['numpy'][0] == out[other][0] > 0
+        np.testing.assert_array_equal(out['numpy'][1], out[other][1])
+        np.testing.assert_allclose(out['numpy'][2], out[other][2], rtol=1e-6,
+                                   equal_nan=True)
 
 
-def test_layer_of_a_block_is_the_nearer_surface():
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_layer_of_a_block_is_the_nearer_surface(backend):
     hist = np.zeros((2, lf.INVERSE_DEPTH_BINS), np.int32)
     blob = np.array([1, 2, 1])
     hist[0, 11:14] = 25 * blob     # wall dominant, twig second
     hist[0, 19:22] = 5 * blob
     hist[1, 19:22] = 25 * blob     # twig dominant, wall second
     hist[1, 11:14] = 5 * blob
-    assert list(lf.second_layer(hist, 5)) == [20, 20]
-    assert list(lf.second_layer(hist, 5, nearer=False)) == [20, 12]
-    assert list(lf.second_layer(hist, 30)) == [-1, -1]
+    assert list(lf.second_layer(hist, 5, backend=backend)) == [20, 20]
+    assert list(lf.second_layer(hist, 5, nearer=False, backend=backend)) == [20, 12]
+    assert list(lf.second_layer(hist, 30, backend=backend)) == [-1, -1]
+
+
+def test_second_layer_backends_agree_on_random_histograms():
+    rng = np.random.default_rng(4)
+    hist = rng.poisson(rng.uniform(0.0, 3.0, (500, 1)), (500, lf.INVERSE_DEPTH_BINS))
+    hist[::7] = 0
+    hist[1::5, rng.integers(0, lf.INVERSE_DEPTH_BINS)] += 40
+    hist = hist.astype(np.int32)
+    for nearer in (True, False):
+        for min_votes in (2, 5, 12):
+            np.testing.assert_array_equal(
+                lf.second_layer(hist, min_votes, nearer, backend='numpy'),
+                lf.second_layer(hist, min_votes, nearer, backend='numba'))

@@ -9,7 +9,7 @@ o3d = pytest.importorskip('open3d')
 
 
 def _cylinder_scene(radius_m=0.004, length_m=0.6, depth_m=1.0):
-    """A thin horizontal cylinder (a twig) at ``depth_m``: raycaster, points, normals."""
+    """Build a thin horizontal cylinder (a twig) at ``depth_m``: raycaster, points, normals."""
     mesh = o3d.geometry.TriangleMesh.create_cylinder(radius=radius_m, height=length_m,
                                                      resolution=32, split=1)
     mesh.rotate(mesh.get_rotation_matrix_from_xyz((0.0, np.pi / 2, 0.0)), center=(0, 0, 0))

@@ -135,3 +135,36 @@ def test_stream_depth_with_and_without_triggers(calib, plane_frames, use_trigger
         assert np.sqrt(np.mean(err ** 2)) < 0.002
     sources = [o.scan.origin_source for o in results]
     assert sources == (['trigger', 'trigger'] if use_triggers else ['gap', 'locked'])
+
+
+@pytest.mark.parametrize('use_triggers', [True, False])
+def test_time_map_built_per_packet_gives_the_same_depth(calib, plane_frames, use_triggers):
+    """Per-packet time maps (trigger / locked scans) equal the whole-scan path bit for bit."""
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    chunks = []
+    for f in frames:
+        chunks += packetizer.feed(f.events, f.triggers)
+    chunks += packetizer.flush()
+    out = {}
+    for incremental in (True, False):
+        decoder = PacketDecoder(640, 480)
+        stream = DepthStream(calib, use_triggers=use_triggers, nominal_depth_m=0.7,
+                             incremental=incremental)
+        items = []
+        for i, chunk in enumerate(chunks):
+            ev, tr = decoder.decode(chunk.payload, 'evt3', 640, 480)
+            items += stream.process(ev, tr, token=i)
+        items += stream.flush()
+        out[incremental] = [o for o in items if o.result is not None]
+    assert len(out[True]) == len(out[False]) == 2
+    built = [o.scan.partial is not None for o in out[True]]
+    assert built == ([True, True] if use_triggers else [False, True])   # gap: origin later
+    for a, b in zip(out[True], out[False]):
+        np.testing.assert_array_equal(a.result.time_us, b.result.time_us)
+        np.testing.assert_array_equal(a.result.depth, b.result.depth)
+        for key in ('events_used', 'pixels_with_events', 'valid'):
+            assert a.result.stats[key] == b.result.stats[key]

@@ -586,6 +586,17 @@ def time_map_first(t, x, y, p, origin_us, window_us, width, height, out_time):
     Returns ``(used, out_of_bounds, outside_window, pixels_with_events)``.
     """
     out_time[:] = np.nan
+    return time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time)
+
+
+@_jit
+def time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time):
+    """:func:`time_map_first` into an existing map (NaN = none yet): the per-packet update.
+
+    Events may come in any number of chunks, in any order: a slot keeps its earliest time.
+    Returns the counts of these events ``(used, out_of_bounds, outside_window, new
+    pixels)``.
+    """
     used = 0
     oob = 0
     outside = 0
@@ -932,10 +943,14 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, out):
+                   phase_odd, line_start, law_offset, cos_min, monotone, out):
     """One lower-envelope pass (``core.surface_envelope``); ``out`` = new lines.
 
-    Returns how many pixels moved.
+    ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
+    pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
+    each neighbour's depth with the depth at which the line would be ``threshold`` lower
+    (one compare instead of a division) and evaluates the exact test only near it — the
+    same result. Returns how many pixels moved.
     """
     height, width = line.shape
     size = 2 * radius + 1
@@ -962,6 +977,15 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             a = np.float64(ray_a[v, u])
             b = np.float64(ray_b[v, u])
             li = np.float64(k)
+            # depth at which this pixel would see line li − threshold: a neighbour is a
+            # suspect only beyond it (monotone law); a 1e-6 margin keeps the exact test
+            z_thr = -1.0
+            if monotone != 0:
+                bt = (li - threshold - line_centre) / line_focal
+                z_thr = (alpha + beta * bt) / (a + b * bt)
+            use_thr = z_thr > 0.0 and math.isfinite(z_thr)
+            z_lo = z_thr * (1.0 - 1e-6)
+            z_hi = z_thr * (1.0 + 1e-6)
             suspect = False
             for dv in range(-1, 2):
                 y = v + dv
@@ -972,6 +996,9 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                     if (dv == 0 and du == 0) or x < 0 or x >= width:
                         continue
                     zj = np.float64(depth[y, x])
+                    if use_thr and ((monotone < 0 and zj < z_lo)
+                                    or (monotone > 0 and zj > z_hi)):
+                        continue
                     if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
                         continue
                     c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
@@ -1001,3 +1028,43 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                     out[v, u] = new
                     changed += 1
     return changed
+
+
+@_jit
+def second_layer(hist, min_votes, nearer, out):
+    """Per block the bin of its second depth layer (``latency_field.second_layer``).
+
+    ``hist`` (blocks, bins) int32; ``out`` (blocks,) int32 (-1 = none) is overwritten.
+    The same arithmetic as the numpy path: ±1-bin sums, the dominant bin ±2 masked, the
+    first maximum wins ties.
+    """
+    nblocks, n = hist.shape
+    smooth = np.empty(n, np.float64)
+    for b in range(nblocks):
+        total = 0
+        for i in range(n):
+            total += hist[b, i]
+        if total < min_votes:
+            out[b] = -1          # no bin sum of three can reach min_votes
+            continue
+        dom = 0
+        for i in range(n):
+            s = np.float64(hist[b, i])
+            if i > 0:
+                s += hist[b, i - 1]
+            if i < n - 1:
+                s += hist[b, i + 1]
+            smooth[i] = s
+            if s > smooth[dom]:
+                dom = i
+        second = 0
+        best = -np.inf
+        for i in range(n):
+            s = -1.0 if abs(i - dom) <= 2 else smooth[i]
+            if s > best:
+                best = s
+                second = i
+        if best >= min_votes:
+            out[b] = max(second, dom) if nearer else second
+        else:
+            out[b] = -1

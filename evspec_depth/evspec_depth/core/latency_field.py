@@ -366,7 +366,7 @@ def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
     return hist
 
 
-def second_layer(depth_hist, min_votes, nearer=True):
+def second_layer(depth_hist, min_votes, nearer=True, backend=None):
     """Per block the inverse-depth bin of the layer that gets its own latency (-1 = none).
 
     The dominant bin ±2 is masked; the largest remaining bin (its ±1 neighbours summed)
@@ -375,6 +375,11 @@ def second_layer(depth_hist, min_votes, nearer=True):
     the surface with the tightest votes — a bright wall even where a dark twig in front of
     it has more pixels — so the thin near object is the one to re-decode.
     """
+    if resolve_backend(backend) == 'numba':
+        out = np.empty(depth_hist.shape[0], np.int32)
+        numba_kernels().second_layer(np.ascontiguousarray(depth_hist, np.int32),
+                                     float(min_votes), bool(nearer), out)
+        return out
     h = depth_hist.astype(np.float64)
     smooth = h.copy()
     smooth[:, 1:] += h[:, :-1]
@@ -450,7 +455,8 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
     """
     nby, nbx = model.shape
     dh = depth_histogram(depth, block, nbx, nby, backend=backend)
-    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)), nearer)
+    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)), nearer,
+                             backend)
     nblocks = nby * nbx
     nan = np.full(nblocks, np.nan)
     if not (layer_bin >= 0).any():

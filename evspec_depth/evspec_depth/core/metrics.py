@@ -124,7 +124,7 @@ def _within_bounds(transform, centroid, max_translation_m, max_rotation_deg):
 
 
 def _clamped_step(current, step, centroid, max_translation_m, max_rotation_deg):
-    """The transform part way from ``current`` to ``step`` that ends on the bound."""
+    """Return the transform part way from ``current`` to ``step`` that ends on the bound."""
     import cv2
     delta = step @ np.linalg.inv(current)
     rvec = cv2.Rodrigues(delta[:3, :3])[0].ravel()

@@ -133,6 +133,38 @@ class DepthResult:
         return int(np.count_nonzero(np.isfinite(self.depth)))
 
 
+class PartialTimeMap:
+    """The ``first`` time map of one scan, updated as its packets arrive (numba path).
+
+    ``time_us`` (H, W) float32 [µs since ``origin_us``] (NaN = none yet); counts as in
+    :class:`~.time_map.TimeMap`; ``ms``: time spent in :meth:`add` so far.
+    """
+
+    def __init__(self, estimator, origin_us):
+        g = estimator.geometry
+        self._width, self._height = int(g.width), int(g.height)
+        self.window_us = float(estimator.scan_window_us)
+        self.origin_us = int(origin_us)
+        self._flat = np.full(g.height * g.width, np.nan, np.float32)
+        self.time_us = self._flat.reshape(g.height, g.width)
+        self.used = self.out_of_bounds = self.outside_window = self.pixels = 0
+        self.ms = 0.0
+
+    def add(self, events):
+        """Fold a chunk of the scan's events (``EVENT_DTYPE``) into the map."""
+        if not events.size:
+            return
+        t0 = time.perf_counter()
+        used, oob, outside, pixels = numba_kernels().time_map_first_add(
+            events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
+            self.window_us, self._width, self._height, self._flat)
+        self.used += int(used)
+        self.out_of_bounds += int(oob)
+        self.outside_window += int(outside)
+        self.pixels += int(pixels)
+        self.ms += 1e3 * (time.perf_counter() - t0)
+
+
 class DepthEstimator:
     """Depth from the events of one scan for a calibrated camera + raster projector."""
 
@@ -152,6 +184,7 @@ class DepthEstimator:
         self.scan_window_us = float(c.scan_window_us or self.geometry.frame_period_us)
         self._scratch = None
         self._uniform_starts = ln._uniform_starts(self.geometry)
+        self._monotone = se.line_depth_monotonicity(self.geometry)
 
     def _buffers(self):
         """Scratch arrays of the numba path, allocated once and reused by every scan."""
@@ -250,6 +283,46 @@ class DepthEstimator:
         tm.pixels = int(pixels)
         return tm
 
+    def open_time_map(self, origin_us):
+        """Start a :class:`PartialTimeMap` for a scan at ``origin_us`` (None if unsupported).
+
+        Only the numba ``first`` statistic is built packet by packet (its result does not
+        depend on how the events are chunked); other configurations return None and the
+        caller keeps :meth:`depth_from_events`.
+        """
+        if not self.incremental_time_map:
+            return None
+        return PartialTimeMap(self, origin_us)
+
+    @property
+    def incremental_time_map(self):
+        """Tell whether this configuration builds time maps packet by packet."""
+        return self.backend == 'numba' and self.config.time_statistic == 'first'
+
+    def accepts_partial(self, partial, origin_us):
+        """Tell whether ``partial`` was built for ``origin_us`` under the current config."""
+        return (partial is not None and self.incremental_time_map
+                and partial.origin_us == int(origin_us)
+                and partial.window_us == self.scan_window_us
+                and partial.time_us.shape == self.geometry.shape)
+
+    def depth_from_partial(self, partial, time_offset_us=0.0, power=1.0):
+        """Return the :class:`DepthResult` of a scan whose time map was built per packet.
+
+        The same result as :meth:`depth_from_events` on all the scan's events;
+        ``ms['time_map']`` is the time the per-packet updates took in total (spent while
+        the scan was arriving, not at its close).
+        """
+        result = self.depth_from_time_map(partial.time_us, time_offset_us, power,
+                                          pixels_with_events=partial.pixels)
+        result.ms['time_map'] = 0.0
+        result.ms['time_map_incremental'] = partial.ms
+        result.ms['total'] = result.ms['depth']
+        result.stats.update(events_used=partial.used,
+                            events_out_of_bounds=partial.out_of_bounds,
+                            events_outside_window=partial.outside_window)
+        return result
+
     def prior_for(self, power=1.0):
         """Return the latency prior with the projector ``power`` in the brightest surface."""
         if power is None or power == 1.0 or not 0.0 < power <= 1.0:
@@ -302,7 +375,7 @@ class DepthEstimator:
         moved = 0
         if c.envelope:
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
-                                         backend=self.backend)
+                                         backend=self.backend, monotone=self._monotone)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()

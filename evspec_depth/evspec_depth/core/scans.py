@@ -43,7 +43,9 @@ class Scan:
     ``locked`` (gap mode, phase locked to earlier triggers) or ``gap`` (estimated);
     ``events``: ``EVENT_DTYPE`` (n,) in ``[origin, close)``; ``t_last_us``: the last event
     time (-1 = none); ``tokens``: what the caller passed with the pushes that carried this
-    scan's events (packet headers), in order; ``index``: running scan number.
+    scan's events (packet headers), in order; ``index``: running scan number;
+    ``partial``: what the assembler's ``accumulator`` built from the events as they came
+    (a per-packet time map; None without one).
     """
 
     index: int
@@ -52,6 +54,7 @@ class Scan:
     events: np.ndarray
     t_last_us: int
     tokens: list = field(default_factory=list)
+    partial: object = None
 
     @property
     def event_count(self):
@@ -120,6 +123,7 @@ class _OpenScan:
         self.tokens = []
         self.count = 0
         self.t_last = -1
+        self.partial = None
 
 
 class ScanAssembler:
@@ -129,7 +133,7 @@ class ScanAssembler:
                  tail_us=1000.0, use_triggers=True, trigger_channel=None,
                  missing_margin_us=500.0, gap_us=1500.0, bin_us=100.0,
                  active_events_per_bin=10, max_scan_events=4_000_000,
-                 backwards_tolerance_us=None, timeline=None):
+                 backwards_tolerance_us=None, timeline=None, accumulator=None):
         self.frame_period_us = float(frame_period_us)
         self.close_after_us = float(scan_start_us + active_scan_us + tail_us)
         self.use_triggers = bool(use_triggers)
@@ -141,6 +145,9 @@ class ScanAssembler:
         self.max_scan_events = int(max_scan_events)
         self.backwards_tolerance_us = float(backwards_tolerance_us or self.frame_period_us)
         self.timeline = timeline if timeline is not None else RigTimeline()
+        # accumulator(origin_us) → object with add(events), or None: fed every chunk of a
+        # trigger / phase-locked scan as it arrives (DepthStream: the per-packet time map)
+        self.accumulator = accumulator
         self.counters = {'scans': 0, 'triggers': 0, 'not_scan': 0, 'empty_scans': 0,
                          'events_between_scans': 0, 'resets': 0, 'truncated_scans': 0,
                          'missed_triggers': 0}
@@ -269,6 +276,8 @@ class ScanAssembler:
                 self.counters['not_scan'] += 1
                 continue
             self._open = _OpenScan(boundary, source)
+            if self.accumulator is not None:
+                self._open.partial = self.accumulator(boundary)
         self._add_to_open(events[start:], token)
         return [s for s in scans if s is not None]
 
@@ -289,6 +298,8 @@ class ScanAssembler:
                 self.counters['truncated_scans'] += 1
                 inside = inside[:max(0, self.max_scan_events - scan.count)]
             scan.chunks.append(inside)
+            if scan.partial is not None:
+                scan.partial.add(inside)
             scan.count += int(inside.size)
             scan.t_last = int(inside['t'][-1])
         if token is not None and (not scan.tokens or scan.tokens[-1] is not token):
@@ -311,7 +322,8 @@ class ScanAssembler:
         self.counters['scans'] += 1
         index = self._next_index
         self._next_index += 1
-        return Scan(index, scan.origin_us, scan.source, events, scan.t_last, scan.tokens)
+        return Scan(index, scan.origin_us, scan.source, events, scan.t_last, scan.tokens,
+                    scan.partial)
 
     # --- gap mode --------------------------------------------------------------------
 

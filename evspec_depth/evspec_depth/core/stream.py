@@ -101,18 +101,25 @@ class DepthStream:
 
     ``calib`` / ``config``: for the :class:`DepthEstimator`; the assembler options are
     those of :class:`ScanAssembler`. ``nominal_depth_m``: used only for a trigger-less
-    stream that never saw a trigger.
+    stream that never saw a trigger. ``incremental``: build the time map of trigger /
+    phase-locked scans packet by packet as they arrive (numba ``first`` only; the same
+    depth), so that only the rest of the pipeline runs when a scan closes.
     """
 
     def __init__(self, calib, config=None, use_triggers=True, tail_us=1000.0, gap_us=1500.0,
-                 nominal_depth_m=1.0, estimator=None):
+                 nominal_depth_m=1.0, estimator=None, incremental=True):
         self.estimator = estimator or DepthEstimator(calib, config)
         g = self.estimator.geometry
         self.timeline = RigTimeline()
         self.assembler = ScanAssembler(g.frame_period_us, g.active_scan_us, g.scan_start_us,
                                        tail_us=tail_us, use_triggers=use_triggers,
-                                       gap_us=gap_us, timeline=self.timeline)
+                                       gap_us=gap_us, timeline=self.timeline,
+                                       accumulator=self._open_time_map if incremental
+                                       else None)
         self.nominal_depth_m = float(nominal_depth_m)
+
+    def _open_time_map(self, origin_us):
+        return self.estimator.open_time_map(origin_us)
 
     def push(self, events, triggers=None, token=None):
         """Add events; return ``(scans, reset)`` — completed scans, not yet processed."""
@@ -135,6 +142,9 @@ class DepthStream:
             self.assembler.lock_phase(origin)
         if power is None:
             power = self.timeline.power_at(origin)
+        if self.estimator.accepts_partial(scan.partial, origin):
+            # the time map was built packet by packet while the scan arrived
+            return self.estimator.depth_from_partial(scan.partial, power=power)
         return self.estimator.depth_from_events(scan.events, origin, power=power)
 
     def process(self, events, triggers=None, token=None):

@@ -112,21 +112,47 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     return out, int(np.count_nonzero(allowed))
 
 
+def line_depth_monotonicity(geometry):
+    """Return −1 / +1 when the line of every pixel falls / rises with depth z > 0, else 0.
+
+    ``ℓ(z) = c + f (α − z A)/(z B − β)``: ``dℓ/dz = f (Aβ − αB)/(zB − β)²``, one sign per
+    pixel; no pole at z > 0 when ``β/B ≤ 0`` everywhere (a few ms: compute it once per
+    geometry, as ``DepthEstimator`` does).
+    """
+    g = geometry
+    a = np.asarray(g.ray_a, np.float64)
+    b = np.asarray(g.ray_b, np.float64)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        pole = g.coef_beta / b
+    sign = np.sign(g.line_focal * (a * g.coef_beta - g.coef_alpha * b))
+    out = 0
+    if np.all(~np.isfinite(pole) | (pole <= 0)) and np.all(np.isfinite(a) & np.isfinite(b)):
+        if np.all(sign < 0):
+            out = -1
+        elif np.all(sign > 0):
+            out = 1
+    return out
+
+
 def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
                       quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
-                      backend=None):
+                      backend=None, monotone=None):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
     lines; both updated in place (the depth of a moved pixel is that of its new integer
     line). ``tmap`` (H, W) float32 [µs since the origin]; ``law_offset_us``: the latency
     law's offset ``a`` [µs]. Returns how many pixel updates were made over all passes.
+    ``monotone`` (numba path): the :func:`line_depth_monotonicity` shortcut (None = from
+    the geometry, 0 = always the exact test).
     """
     from .lines import _line_depth_numpy
     g = geometry
     total = 0
     use_numba = resolve_backend(backend) == 'numba'
+    if use_numba and monotone is None:
+        monotone = line_depth_monotonicity(g)
     for _ in range(int(iterations)):
         if use_numba:
             new = np.empty_like(line)
@@ -135,7 +161,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                new))
+                int(monotone), new))
         else:
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
                                                 float(quantile), float(threshold),
