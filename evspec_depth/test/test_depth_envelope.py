@@ -108,3 +108,24 @@ def test_second_layer_backends_agree_on_random_histograms():
             np.testing.assert_array_equal(
                 lf.second_layer(hist, min_votes, nearer, backend='numpy'),
                 lf.second_layer(hist, min_votes, nearer, backend='numba'))
+
+
+def test_decode_gate_flags_do_not_change_the_envelope(calib):
+    """The decode's envelope-gate flags only skip pixels the exact gate refuses."""
+    from evspec_depth.core.backend import numba_kernels
+    from evspec_depth.core.pipeline import DepthEstimator
+    from evspec_driver.core.virtual_rig import VirtualRig
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    rig = VirtualRig('branch', 'portable', seed=0, scene_params={'distance_m': 1.0},
+                     encode=False)
+    frame = rig.frame()
+    origin = int(frame.triggers['t'][0])
+    est = DepthEstimator(calib)
+    out = {}
+    for use_gate in (True, False):
+        est.use_envelope_gate = use_gate
+        out[use_gate] = est.depth_from_events(frame.events, origin)
+    assert out[True].stats['envelope_moved'] == out[False].stats['envelope_moved'] > 0
+    np.testing.assert_array_equal(out[True].line_integer, out[False].line_integer)
+    np.testing.assert_array_equal(out[True].depth, out[False].depth)

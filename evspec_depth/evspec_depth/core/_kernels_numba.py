@@ -14,6 +14,9 @@ import numba
 import numpy as np
 
 STAT_FIRST, STAT_LAST, STAT_MEAN, STAT_ROBUST_MEAN = 0, 1, 2, 3
+GATE_MARGIN_US = 1e-5
+"""Slack [µs] of the decode's envelope-gate flags: a flag is 0 only where the exact gate
+(line-start table, which uniform starts match to 1e-6 µs) surely refuses."""
 
 _jit = numba.njit(cache=True, nogil=True, error_model='numpy')
 
@@ -644,13 +647,19 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                        phase_even, phase_odd, scan_start_us, line_period_us, lines,
                        line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_norm2,
                        ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
-                       out_depth):
+                       out_depth, line_start, gate_offset, cos_min, out_gate):
     """:func:`decode_lines` in two vectorisable loops per row (same arithmetic, float64).
 
     Loop 1 writes each pixel's latency (block latency corrected for the pixel's distance
     when ``inverse_reflectance`` is not empty) into the row scratch ``pixel_latency``
     (W,) float64; loop 2 decodes with it. In one loop the per-pixel correction reads 9
     arrays and writes 3, more runtime alias checks than LLVM vectorises (2.6× slower).
+
+    ``out_gate`` (H, W) uint8 (size 0: skipped): 0 where the envelope's latency-law gate
+    surely refuses to move the pixel one line down (the first test of
+    :func:`envelope_lines`, with ``gate_offset`` = the law offset; from this pass's
+    residual, conservative by ``GATE_MARGIN_US``), 1 where it may pass — the envelope
+    then skips the zeros unread.
     """
     height, width = tmap.shape
     correct = inverse_reflectance.size > 0
@@ -673,16 +682,38 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
         else:
             for u in range(width):
                 pixel_latency[u] = latency[v, u]
+        if out_gate.size == 0:
+            for u in range(width):
+                tv = np.float64(tmap[v, u])
+                k, r = _pass_line(tv - pixel_latency[u], np.float64(phase_even[v, u]),
+                                  np.float64(phase_odd[v, u]), scan_start_us, period,
+                                  inv_period)
+                zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                    alpha, beta)
+                ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+                out_line[v, u] = np.int32(k) if ok else -1
+                out_resid[v, u] = r if ok else np.nan
+                out_depth[v, u] = zk if ok else np.nan
+            continue
         for u in range(width):
             tv = np.float64(tmap[v, u])
-            k, r = _pass_line(tv - pixel_latency[u], np.float64(phase_even[v, u]),
-                              np.float64(phase_odd[v, u]), scan_start_us, period, inv_period)
+            lat = pixel_latency[u]
+            pe = np.float64(phase_even[v, u])
+            po = np.float64(phase_odd[v, u])
+            k, r = _pass_line(tv - lat, pe, po, scan_start_us, period, inv_period)
             zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal, alpha,
                                 beta)
             ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
             out_line[v, u] = np.int32(k) if ok else -1
             out_resid[v, u] = r if ok else np.nan
             out_depth[v, u] = zk if ok else np.nan
+            # the envelope's gate from this pass, conservative by GATE_MARGIN_US
+            # (uniform line starts: the table differs from start + k·T by ≤ 1e-6 µs)
+            en = r + lat - gate_offset
+            odd = k - 2.0 * math.floor(k * 0.5) > 0.5
+            ep = en + period + ((po - pe) if odd else (pe - po))
+            out_gate[v, u] = 1 if (ok and k >= 1.0 and en > -GATE_MARGIN_US
+                                   and ep * cos_min <= en + GATE_MARGIN_US) else 0
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
@@ -943,23 +974,28 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, monotone, out):
+                   phase_odd, line_start, law_offset, cos_min, monotone, gate, out):
     """One lower-envelope pass (``core.surface_envelope``); ``out`` = new lines.
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
     each neighbour's depth with the depth at which the line would be ``threshold`` lower
     (one compare instead of a division) and evaluates the exact test only near it — the
-    same result. Returns how many pixels moved.
+    same result. ``gate`` (H, W) uint8 (size 0 = none): pixels at 0 cannot pass the
+    latency-law gate (flags of :func:`decode_lines_split`) and are skipped unread.
+    Returns how many pixels moved.
     """
     height, width = line.shape
     size = 2 * radius + 1
     buf = np.empty(size * size)
     changed = 0
+    gated = gate.size > 0
+    out[:, :] = line
     for v in range(height):
         for u in range(width):
+            if gated and gate[v, u] == 0:
+                continue
             k = line[v, u]
-            out[v, u] = k
             zi = np.float64(depth[v, u])
             if k < 0 or not (zi > 0):
                 continue

@@ -30,6 +30,9 @@ from .backend import numba_kernels, resolve_backend
 from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map
 
 
+_NO_GATE = np.zeros((0, 0), np.uint8)
+
+
 class DepthConfigError(ValueError):
     """A depth configuration value outside its documented range (names the field)."""
 
@@ -201,6 +204,7 @@ class DepthEstimator:
                 'off_pixels': np.empty((height * width, 2), np.int32),
                 'fit_row': np.empty(width, np.float64),
                 'support_row': np.empty(width, np.int32),
+                'gate': np.empty((height, width), np.uint8),
             }
         return self._scratch
 
@@ -354,6 +358,7 @@ class DepthEstimator:
         field_ = self.latency_field(tmap, time_offset_us, power)
         ms['latency'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
+        self._gate_valid = False
         if fast:
             line_int, resid, depth0 = self._decode(tmap, field_, prior)
         else:
@@ -370,12 +375,16 @@ class DepthEstimator:
             if layer_blocks:
                 relabelled = ln.redecode_layer(tmap, depth0, line_int, resid, layer, g,
                                                c.latency_block_px, prior, self.backend)
+                if relabelled and self._gate_valid:
+                    self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         moved = 0
         if c.envelope:
+            gate = self._buffers()['gate'] if self._gate_valid else None
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
-                                         backend=self.backend, monotone=self._monotone)
+                                         backend=self.backend, monotone=self._monotone,
+                                         gate=gate)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -422,8 +431,27 @@ class DepthEstimator:
             g.phase_even_us, g.phase_odd_us, g.scan_start_us, g.line_period_us,
             int(g.lines), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
             g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, b['row_latency'],
-            line_int, b['resid'], b['depth0'])
+            line_int, b['resid'], b['depth0'], g.line_start_us, float(prior.offset_us),
+            float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE)
+        self._gate_valid = self._gate_wanted()
         return line_int, b['resid'], b['depth0']
+
+    use_envelope_gate = True
+    """Let the decode flag the pixels the envelope can skip (False: the envelope tests all;
+    the same result, tests compare both)."""
+
+    def _gate_wanted(self):
+        return bool(self.config.envelope and self.use_envelope_gate)
+
+    def _open_gate_in_layer_blocks(self, layer):
+        """Set the envelope gate to 1 (examine exactly) in blocks the layer re-decoded."""
+        g = self.geometry
+        block = self.config.latency_block_px
+        nby, nbx = self.block_model.shape
+        blocks = (layer.bin >= 0) & np.isfinite(layer.latency_us)
+        mask = np.repeat(np.repeat(blocks.reshape(nby, nbx), block, 0), block, 1)
+        gate = self._buffers()['gate']
+        gate[mask[:g.height, :g.width]] = 1
 
     def refine_finish(self, line_int, min_support):
         """Sub-line fit (when ``refine``), support filter and triangulation in one kernel.

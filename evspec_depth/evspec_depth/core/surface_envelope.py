@@ -39,6 +39,7 @@ REL_TOL = 0.2
 MIN_COUNT = 5
 ITERATIONS = 2
 COS_MIN = 0.15
+_NO_GATE = np.zeros((0, 0), np.uint8)
 
 
 def line_at_depth(geometry, depth, sel=(slice(None),)):
@@ -137,7 +138,7 @@ def line_depth_monotonicity(geometry):
 def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
                       quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
-                      backend=None, monotone=None):
+                      backend=None, monotone=None, gate=None):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
@@ -145,7 +146,9 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     line). ``tmap`` (H, W) float32 [µs since the origin]; ``law_offset_us``: the latency
     law's offset ``a`` [µs]. Returns how many pixel updates were made over all passes.
     ``monotone`` (numba path): the :func:`line_depth_monotonicity` shortcut (None = from
-    the geometry, 0 = always the exact test).
+    the geometry, 0 = always the exact test); ``gate`` (numba path, (H, W) uint8 or
+    None): the decode's latency-law gate flags (0 = cannot move; moved pixels are set to
+    1 here for the next pass).
     """
     from .lines import _line_depth_numpy
     g = geometry
@@ -161,7 +164,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                int(monotone), new))
+                int(monotone), gate if gate is not None else _NO_GATE, new))
         else:
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
                                                 float(quantile), float(threshold),
@@ -173,5 +176,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         v, u = np.nonzero(moved)
         line[v, u] = new[v, u]
         depth[v, u] = _line_depth_numpy(new[v, u], g, (v, u))
+        if gate is not None:
+            gate[v, u] = 1          # re-examined exactly in the next pass
         total += changed
     return total
