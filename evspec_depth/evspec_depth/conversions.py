@@ -26,6 +26,12 @@ class ConversionError(ValueError):
     """A message whose encoding, sizes or fields cannot be converted."""
 
 
+def _kernels():
+    """Return the numba kernels of ``core`` (one-pass cloud fill), or None without numba."""
+    from evspec_depth.core.backend import numba_kernels
+    return numba_kernels()
+
+
 def byte_buffer(nbytes):
     """Return ``(array.array('B') of nbytes, writable uint8 numpy view of it)``."""
     buf = array.array('B', bytes(1)) * int(nbytes) if nbytes else array.array('B')
@@ -102,7 +108,11 @@ def pointcloud_msg(depth, ray_x, ray_y, header, organized=True, rgb=None):
         n_h, n_w = 1, int(np.count_nonzero(mask))
     buf, view = byte_buffer(n_h * n_w * dtype.itemsize)
     points = view.view(dtype).reshape(n_h, n_w) if n_w else np.zeros((n_h, 0), dtype)
-    if mask is None:
+    kernels = _kernels() if mask is None and rgb is None else None
+    if kernels is not None and depth.flags.c_contiguous and \
+            ray_x.dtype == np.float32 and ray_y.dtype == np.float32:
+        kernels.fill_xyz(depth, ray_x, ray_y, view.view('<f4'))
+    elif mask is None:
         np.multiply(depth, ray_x, out=points['x'])
         np.multiply(depth, ray_y, out=points['y'])
         points['z'] = depth

@@ -45,3 +45,18 @@ def test_organised_and_dense_clouds():
     dense = conv.pointcloud_msg(depth, rx, ry, Header(), organized=False)
     assert (dense.height, dense.width) == (1, 47) and dense.is_dense
     assert np.all(np.isfinite(conv.pointcloud2_to_numpy(dense)['z']))
+
+
+def test_organised_cloud_kernel_and_numpy_paths_give_the_same_bytes(monkeypatch):
+    """The one-pass numba fill and the numpy field writes build identical clouds."""
+    rng = np.random.default_rng(5)
+    depth = rng.uniform(0.3, 2.0, (48, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = np.nan
+    ray_x = rng.uniform(-0.5, 0.5, depth.shape).astype(np.float32)
+    ray_y = rng.uniform(-0.4, 0.4, depth.shape).astype(np.float32)
+    fast = conv.pointcloud_msg(depth, ray_x, ray_y, Header())
+    monkeypatch.setattr(conv, '_kernels', lambda: None)
+    slow = conv.pointcloud_msg(depth, ray_x, ray_y, Header())
+    assert bytes(fast.data) == bytes(slow.data)
+    points = conv.pointcloud2_to_numpy(fast)
+    np.testing.assert_array_equal(points['z'], depth)

@@ -1104,3 +1104,20 @@ def second_layer(hist, min_votes, nearer, out):
             out[b] = max(second, dom) if nearer else second
         else:
             out[b] = -1
+
+
+@_jit
+def fill_xyz(depth, ray_x, ray_y, out):
+    """Interleave ``x = Z·ray_x, y = Z·ray_y, z = Z`` float32 into ``out`` (H·W·3,).
+
+    One pass for a PointCloud2 buffer (NaN depth gives NaN points); numpy needs three
+    strided passes.
+    """
+    height, width = depth.shape
+    for v in range(height):
+        for u in range(width):
+            z = depth[v, u]
+            i = 3 * (v * width + u)
+            out[i] = z * ray_x[v, u]
+            out[i + 1] = z * ray_y[v, u]
+            out[i + 2] = z
