@@ -168,3 +168,30 @@ def test_time_map_built_per_packet_gives_the_same_depth(calib, plane_frames, use
         np.testing.assert_array_equal(a.result.depth, b.result.depth)
         for key in ('events_used', 'pixels_with_events', 'valid'):
             assert a.result.stats[key] == b.result.stats[key]
+
+
+def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_frames):
+    """PartialTimeMap's latency votes equal block_hough of the final map bit for bit."""
+    from evspec_depth.core import latency_field as lf
+    from evspec_depth.core.backend import numba_kernels
+    from evspec_depth.core.pipeline import DepthEstimator
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    est = DepthEstimator(calib)
+    events = frames[0].events
+    origin = int(frames[0].triggers['t'][0])
+    rng = np.random.default_rng(6)
+    # duplicate a slice with later and earlier times: slots get lowered out of order
+    extra = events[rng.integers(0, events.size, 5000)].copy()
+    extra['t'] = extra['t'] + rng.integers(-30, 30, extra.size)
+    mixed = np.concatenate([events, extra])
+    partial = est.open_time_map(origin)
+    for chunk in np.array_split(mixed[rng.permutation(mixed.size)], 7):
+        partial.add(chunk)
+    whole = est.time_map(mixed, origin)
+    np.testing.assert_array_equal(partial.time_us, whole.time_us)
+    ref = lf.block_hough(whole.time_us, est.geometry, est.config.latency_block_px,
+                         row_step=est.config.latency_step, backend='numba')
+    for a, b in zip(partial.votes, ref):
+        np.testing.assert_array_equal(a, b)

@@ -1121,3 +1121,80 @@ def fill_xyz(depth, ray_x, ray_y, out):
             out[i] = z * ray_x[v, u]
             out[i + 1] = z * ray_y[v, u]
             out[i + 2] = z
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b, weight):
+    """Add ``weight`` (±1) to the two latency bins of one pixel (as :func:`block_hough`)."""
+    a0 = tv - scan_start_us - pe
+    a1 = tv - scan_start_us - po - line_period_us
+    f0 = a0 * inv_period
+    f1 = a1 * inv_period
+    i0 = int((f0 - math.floor(f0)) * nbins)
+    i1 = int((f1 - math.floor(f1)) * nbins)
+    if i0 >= nbins:
+        i0 = nbins - 1
+    if i1 >= nbins:
+        i1 = nbins - 1
+    hist[b, i0] += weight
+    hist[b, i1] += weight
+
+
+@_jit
+def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, out_time,
+                             phase_even, phase_odd, scan_start_us, line_period_us, block,
+                             nbx, row_step, hist, tsum, tcount):
+    """:func:`time_map_first_add` that also keeps the :func:`block_hough` votes current.
+
+    When a voting pixel (every ``row_step``-th column) gets its time or an earlier one,
+    its old votes are taken back and the new ones added, so ``hist`` / ``tsum`` /
+    ``tcount`` equal :func:`block_hough` of the map at every moment — bit for bit: the
+    counts are small integers in float32 and ``tsum`` adds float32 times in float64,
+    exact in any order. Returns the counts of :func:`time_map_first_add`.
+    """
+    used = 0
+    oob = 0
+    outside = 0
+    pixels = 0
+    window = np.uint64(math.ceil(window_us))
+    w = np.uint64(width)
+    h = np.uint64(height)
+    nbins = hist.shape[1]
+    inv_period = 1.0 / (2.0 * line_period_us)
+    step = np.uint64(row_step)
+    blk = np.uint64(block)
+    for i in range(t.size):
+        if p[i] == 0:
+            continue
+        xi = np.uint64(x[i])
+        yi = np.uint64(y[i])
+        if xi >= w or yi >= h:
+            oob += 1
+            continue
+        dt = t[i] - origin_us
+        if np.uint64(dt) >= window:        # negative dt wraps to a huge unsigned value
+            outside += 1
+            continue
+        rel = np.float32(dt)
+        j = yi * w + xi
+        cur = out_time[j]
+        if not cur <= rel:
+            fresh = cur != cur
+            if fresh:
+                pixels += 1
+            out_time[j] = rel
+            if xi % step == 0:
+                b = (yi // blk) * np.uint64(nbx) + xi // blk
+                pe = phase_even[yi, xi]
+                po = phase_odd[yi, xi]
+                if not fresh:
+                    _vote(cur, pe, po, scan_start_us, line_period_us, inv_period, nbins,
+                          hist, b, -1.0)
+                    tsum[b] -= cur
+                else:
+                    tcount[b] += 1
+                _vote(rel, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist,
+                      b, 1.0)
+                tsum[b] += rel
+        used += 1
+    return used, oob, outside, pixels

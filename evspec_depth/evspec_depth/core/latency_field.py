@@ -397,16 +397,18 @@ def second_layer(depth_hist, min_votes, nearer=True, backend=None):
 
 def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
                            alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0,
-                           row_step=1, per_pixel=True, backend=None):
+                           row_step=1, per_pixel=True, backend=None, votes=None):
     """Estimate the :class:`LatencyField` of one scan's time map (see the module docstring).
 
     ``model``: :class:`BlockModel` of the geometry; ``prior``: :class:`LatencyPrior`;
     ``time_offset_us``: added to every latency candidate before the floor rule (used by
     the trigger-less origin search); ``per_pixel``: also return the effective reflectance
-    field for the per-pixel distance correction.
+    field for the per-pixel distance correction; ``votes``: ``(hist, tsum, tcount)`` of
+    :func:`block_hough` when already counted (per packet, ``PartialTimeMap``).
     """
-    hist, tsum, tcount = block_hough(tmap, geometry, block, row_step=row_step,
-                                     backend=backend)
+    if votes is None:
+        votes = block_hough(tmap, geometry, block, row_step=row_step, backend=backend)
+    hist, tsum, tcount = votes
     nby, nbx = model.shape
     period = 2.0 * geometry.line_period_us
     votes = tcount.reshape(nby, nbx)

@@ -140,7 +140,9 @@ class PartialTimeMap:
     """The ``first`` time map of one scan, updated as its packets arrive (numba path).
 
     ``time_us`` (H, W) float32 [µs since ``origin_us``] (NaN = none yet); counts as in
-    :class:`~.time_map.TimeMap`; ``ms``: time spent in :meth:`add` so far.
+    :class:`~.time_map.TimeMap`; ``votes``: the latency field's block votes of the map
+    so far (``block_hough``'s ``(hist, tsum, tcount)``, bit for bit); ``ms``: time spent
+    in :meth:`add` so far.
     """
 
     def __init__(self, estimator, origin_us):
@@ -152,15 +154,28 @@ class PartialTimeMap:
         self.time_us = self._flat.reshape(g.height, g.width)
         self.used = self.out_of_bounds = self.outside_window = self.pixels = 0
         self.ms = 0.0
+        # the latency field's block votes, kept current per packet (block_hough's layout)
+        c = estimator.config
+        self.block = int(c.latency_block_px)
+        self.row_step = int(c.latency_step)
+        nby, nbx = estimator.block_model.shape
+        self._nbx = nbx
+        self._geometry = g
+        self.votes = (np.zeros((nby * nbx, lf.HOUGH_BINS), np.float32),
+                      np.zeros(nby * nbx, np.float64), np.zeros(nby * nbx, np.int32))
 
     def add(self, events):
         """Fold a chunk of the scan's events (``EVENT_DTYPE``) into the map."""
         if not events.size:
             return
         t0 = time.perf_counter()
-        used, oob, outside, pixels = numba_kernels().time_map_first_add(
+        g = self._geometry
+        hist, tsum, tcount = self.votes
+        used, oob, outside, pixels = numba_kernels().time_map_first_add_votes(
             events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
-            self.window_us, self._width, self._height, self._flat)
+            self.window_us, self._width, self._height, self._flat, g.phase_even_us,
+            g.phase_odd_us, g.scan_start_us, g.line_period_us, self.block, self._nbx,
+            self.row_step, hist, tsum, tcount)
         self.used += int(used)
         self.out_of_bounds += int(oob)
         self.outside_window += int(outside)
@@ -317,8 +332,11 @@ class DepthEstimator:
         ``ms['time_map']`` is the time the per-packet updates took in total (spent while
         the scan was arriving, not at its close).
         """
+        c = self.config
+        votes = partial.votes if (partial.block, partial.row_step) == \
+            (c.latency_block_px, c.latency_step) else None
         result = self.depth_from_time_map(partial.time_us, time_offset_us, power,
-                                          pixels_with_events=partial.pixels)
+                                          pixels_with_events=partial.pixels, votes=votes)
         result.ms['time_map'] = 0.0
         result.ms['time_map_incremental'] = partial.ms
         result.ms['total'] = result.ms['depth']
@@ -333,20 +351,25 @@ class DepthEstimator:
             return self.prior
         return replace(self.prior, reflectance_max=self.prior.reflectance_max * float(power))
 
-    def latency_field(self, tmap, time_offset_us=0.0, power=1.0):
-        """Return the :class:`~.latency_field.LatencyField` of a time map."""
+    def latency_field(self, tmap, time_offset_us=0.0, power=1.0, votes=None):
+        """Return the :class:`~.latency_field.LatencyField` of a time map.
+
+        ``votes``: the block votes when already counted (:class:`PartialTimeMap`).
+        """
         c = self.config
         return lf.estimate_latency_field(tmap, self.geometry, self.block_model,
                                          self.prior_for(power),
                                          c.latency_block_px, time_offset_us=time_offset_us,
                                          row_step=c.latency_step,
-                                         per_pixel=c.per_pixel_latency, backend=self.backend)
+                                         per_pixel=c.per_pixel_latency, backend=self.backend,
+                                         votes=votes)
 
     def depth_from_time_map(self, tmap, time_offset_us=0.0, power=1.0,
-                            pixels_with_events=None):
+                            pixels_with_events=None, votes=None):
         """Return the :class:`DepthResult` of a time map (H, W) float32 [µs since origin].
 
-        ``pixels_with_events``: the count when the caller knows it (else counted here).
+        ``pixels_with_events``: the count when the caller knows it (else counted here);
+        ``votes``: the latency field's block votes when already counted.
         """
         c = self.config
         g = self.geometry
@@ -355,7 +378,7 @@ class DepthEstimator:
         fast = self.backend == 'numba'
         ms = {}
         t = time.perf_counter()
-        field_ = self.latency_field(tmap, time_offset_us, power)
+        field_ = self.latency_field(tmap, time_offset_us, power, votes)
         ms['latency'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         self._gate_valid = False
