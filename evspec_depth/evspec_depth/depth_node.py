@@ -14,7 +14,10 @@ into depth (numba kernels release the GIL) and messages right away; completed sc
 cannot reach wait in a bounded queue (``queue_size``; when full the oldest is dropped and
 counted); a completed scan is also dropped (counted) while more than
 ``SKIP_BACKLOG_PACKETS`` newer packets wait, so that under overload the latency stays
-bounded and the newest scan is the one processed. Bad input is counted, logged (throttled)
+bounded and the newest scan is the one processed. The time map of the open scan is built
+per packet (``DepthStream``); while the worker is behind in that way, the open scan's
+per-packet map is dropped (``incremental_dropped``) and a scan processed after all takes
+the whole-scan path. Bad input is counted, logged (throttled)
 and dropped. A jump back in sensor time or node time (bag loop) resets the scan state with
 one warning.
 """
@@ -289,6 +292,11 @@ class DepthNode(Node):
             return
         with self._stream_lock:
             scans, reset = self.stream.push(events, triggers, _Token(header, received))
+            if self.node_config.skip_when_behind and \
+                    len(self._intake) > SKIP_BACKLOG_PACKETS and \
+                    self.stream.assembler.drop_partial():
+                # behind: the open scan will likely be skipped, stop its per-packet time map
+                self.counters['incremental_dropped'] += 1
         if reset:
             self.counters['resets'] += 1
             self.get_logger().warning('sensor time went backwards (bag loop or replay '

@@ -171,7 +171,7 @@ def test_time_map_built_per_packet_gives_the_same_depth(calib, plane_frames, use
 
 
 def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_frames):
-    """PartialTimeMap's latency votes equal block_hough of the final map bit for bit."""
+    """Check the per-packet latency votes equal block_hough of the final map bit for bit."""
     from evspec_depth.core import latency_field as lf
     from evspec_depth.core.backend import numba_kernels
     from evspec_depth.core.pipeline import DepthEstimator
@@ -195,3 +195,33 @@ def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_fram
                          row_step=est.config.latency_step, backend='numba')
     for a, b in zip(partial.votes, ref):
         np.testing.assert_array_equal(a, b)
+
+
+def test_dropping_the_open_scans_partial_falls_back_to_the_whole_scan(calib, plane_frames):
+    """A scan whose per-packet map was dropped mid-way gets the same depth from all events."""
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    chunks = []
+    for f in frames:
+        chunks += packetizer.feed(f.events, f.triggers)
+    chunks += packetizer.flush()
+    decoder = PacketDecoder(640, 480)
+    stream = DepthStream(calib, nominal_depth_m=0.7)
+    reference = DepthStream(calib, nominal_depth_m=0.7, incremental=False)
+    ref_decoder = PacketDecoder(640, 480)
+    out, ref, dropped = [], [], 0
+    for i, chunk in enumerate(chunks):
+        ev, tr = decoder.decode(chunk.payload, 'evt3', 640, 480)
+        out += stream.process(ev, tr, token=i)
+        if i == len(chunks) // 4:
+            dropped += stream.assembler.drop_partial()
+        ev, tr = ref_decoder.decode(chunk.payload, 'evt3', 640, 480)
+        ref += reference.process(ev, tr, token=i)
+    out += stream.flush()
+    ref += reference.flush()
+    assert dropped == 1
+    partials = [o.scan.partial is not None for o in out if o.result is not None]
+    assert partials == [False, True]
+    for a, b in zip([o for o in out if o.result is not None],
+                    [o for o in ref if o.result is not None]):
+        np.testing.assert_array_equal(a.result.depth, b.result.depth)

@@ -225,6 +225,19 @@ class ScanAssembler:
             self._last_time = int(now_us)
         return self._close_by_time(self._last_time)
 
+    def drop_partial(self):
+        """Discard what the accumulator built for the open scan (it completes without one).
+
+        For a consumer that is behind: the scan will likely be skipped, so the per-packet
+        work would be wasted; if it is processed after all, it takes the whole-scan path.
+        Returns whether there was one to drop.
+        """
+        scan = self._open
+        if scan is None or scan.partial is None:
+            return False
+        scan.partial = None
+        return True
+
     def flush(self):
         """Close whatever is open (end of a recording)."""
         scans = []

@@ -8,6 +8,10 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
 - ``with_decode_median_ms`` / ``with_decode_p95_ms``: EVT 3.0 decode of the scan's bytes +
   depth + building the ``depth/image`` and ``depth/points`` messages
   (``evspec_depth.conversions``);
+- ``at_close_median_ms`` / ``at_close_p95_ms``: what is left when a scan closes when the
+  time map and the latency votes are built per 1 ms packet while it arrives (as
+  ``DepthStream`` / depth_node do); ``per_packet_ms_per_scan``: those updates, summed
+  over the scan's packets;
 - ``stages_median_ms``: the pipeline's stages;
 - ``latency_ms`` / ``latency_p95_ms`` (unless ``--no-latency``): driver_node (virtual rig,
   real time) in its own process (``--one-process``: in this one) and depth_node + the
@@ -86,7 +90,7 @@ def bench_scans(estimator, scans, warmup, repeats):
     from evspec_driver.core.evt3 import Evt3Decoder
     g = estimator.geometry
     header = Header(stamp=Time(sec=1, nanosec=0), frame_id='evspec_camera_optical_frame')
-    depth_ms, full_ms, stages = [], [], {}
+    depth_ms, full_ms, close_ms, packet_ms, stages = [], [], [], [], {}
     decoder = Evt3Decoder(g.width, g.height)
     for i, (payload, events, origin) in enumerate(scans):
         for _ in range(repeats):
@@ -100,8 +104,22 @@ def bench_scans(estimator, scans, warmup, repeats):
             conv.depth_image_msg(result.depth, header)
             conv.pointcloud_msg(result.depth, g.ray_x, g.ray_y, header)
             t3 = time.perf_counter()
+            # the node's way: time map + latency votes per 1 ms packet while the scan
+            # arrives, the rest when it closes
+            partial = estimator.open_time_map(origin)
+            if partial is not None:
+                t_rel = events['t'] - events['t'][0]
+                cuts = np.searchsorted(t_rel, np.arange(1000, int(t_rel[-1]) + 1000, 1000))
+                for chunk in np.split(events, cuts):
+                    partial.add(chunk)
+                t4 = time.perf_counter()
+                estimator.depth_from_partial(partial)
+                t5 = time.perf_counter()
             if i < warmup:
                 continue
+            if partial is not None:
+                close_ms.append(1e3 * (t5 - t4))
+                packet_ms.append(partial.ms)
             depth_ms.append(1e3 * (t1 - t0))
             full_ms.append(1e3 * (t3 - t2))
             for k, v in result.ms.items():
@@ -110,6 +128,9 @@ def bench_scans(estimator, scans, warmup, repeats):
         'median_ms': percentile(depth_ms, 50), 'p95_ms': percentile(depth_ms, 95),
         'with_decode_median_ms': percentile(full_ms, 50),
         'with_decode_p95_ms': percentile(full_ms, 95),
+        'at_close_median_ms': percentile(close_ms, 50) if close_ms else None,
+        'at_close_p95_ms': percentile(close_ms, 95) if close_ms else None,
+        'per_packet_ms_per_scan': percentile(packet_ms, 50) if packet_ms else None,
         'events_per_scan': int(np.median([s[1].size for s in scans])),
         'scans_timed': len(depth_ms),
         'stages_median_ms': {k: round(percentile(v, 50), 3) for k, v in stages.items()},
