@@ -448,7 +448,8 @@ class DepthNode(Node):
             values['fill_rate'] = round(self.fill_rates[-1], 4)
         for key in ('packets', 'lost_packets', 'bad_packets', 'geometry_mismatch',
                     'dropped_packets', 'dropped_scans', 'empty_scans', 'resets',
-                    'processing_errors', 'camera_info_mismatch', 'bad_rgb'):
+                    'processing_errors', 'camera_info_mismatch', 'bad_rgb',
+                    'incremental_dropped'):
             values[key] = self.counters[key]
         with self._stream_lock:
             values.update({f'scans_{k}': v for k, v in self.stream.assembler.counters.items()})
