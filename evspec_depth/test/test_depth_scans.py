@@ -135,3 +135,93 @@ def test_stream_depth_with_and_without_triggers(calib, plane_frames, use_trigger
         assert np.sqrt(np.mean(err ** 2)) < 0.002
     sources = [o.scan.origin_source for o in results]
     assert sources == (['trigger', 'trigger'] if use_triggers else ['gap', 'locked'])
+
+
+@pytest.mark.parametrize('use_triggers', [True, False])
+def test_time_map_built_per_packet_gives_the_same_depth(calib, plane_frames, use_triggers):
+    """Per-packet time maps (trigger / locked scans) equal the whole-scan path bit for bit."""
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    chunks = []
+    for f in frames:
+        chunks += packetizer.feed(f.events, f.triggers)
+    chunks += packetizer.flush()
+    out = {}
+    for incremental in (True, False):
+        decoder = PacketDecoder(640, 480)
+        stream = DepthStream(calib, use_triggers=use_triggers, nominal_depth_m=0.7,
+                             incremental=incremental)
+        items = []
+        for i, chunk in enumerate(chunks):
+            ev, tr = decoder.decode(chunk.payload, 'evt3', 640, 480)
+            items += stream.process(ev, tr, token=i)
+        items += stream.flush()
+        out[incremental] = [o for o in items if o.result is not None]
+    assert len(out[True]) == len(out[False]) == 2
+    built = [o.scan.partial is not None for o in out[True]]
+    assert built == ([True, True] if use_triggers else [False, True])   # gap: origin later
+    for a, b in zip(out[True], out[False]):
+        np.testing.assert_array_equal(a.result.time_us, b.result.time_us)
+        np.testing.assert_array_equal(a.result.depth, b.result.depth)
+        for key in ('events_used', 'pixels_with_events', 'valid'):
+            assert a.result.stats[key] == b.result.stats[key]
+
+
+def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_frames):
+    """Check the per-packet latency votes equal block_hough of the final map bit for bit."""
+    from evspec_depth.core import latency_field as lf
+    from evspec_depth.core.backend import numba_kernels
+    from evspec_depth.core.pipeline import DepthEstimator
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    est = DepthEstimator(calib)
+    events = frames[0].events
+    origin = int(frames[0].triggers['t'][0])
+    rng = np.random.default_rng(6)
+    # duplicate a slice with later and earlier times: slots get lowered out of order
+    extra = events[rng.integers(0, events.size, 5000)].copy()
+    extra['t'] = extra['t'] + rng.integers(-30, 30, extra.size)
+    mixed = np.concatenate([events, extra])
+    partial = est.open_time_map(origin)
+    for chunk in np.array_split(mixed[rng.permutation(mixed.size)], 7):
+        partial.add(chunk)
+    whole = est.time_map(mixed, origin)
+    np.testing.assert_array_equal(partial.time_us, whole.time_us)
+    ref = lf.block_hough(whole.time_us, est.geometry, est.config.latency_block_px,
+                         row_step=est.config.latency_step, backend='numba')
+    for a, b in zip(partial.votes, ref):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_dropping_the_open_scans_partial_falls_back_to_the_whole_scan(calib, plane_frames):
+    """A scan whose per-packet map was dropped mid-way gets the same depth from all events."""
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    chunks = []
+    for f in frames:
+        chunks += packetizer.feed(f.events, f.triggers)
+    chunks += packetizer.flush()
+    decoder = PacketDecoder(640, 480)
+    stream = DepthStream(calib, nominal_depth_m=0.7)
+    reference = DepthStream(calib, nominal_depth_m=0.7, incremental=False)
+    ref_decoder = PacketDecoder(640, 480)
+    out, ref, dropped = [], [], 0
+    for i, chunk in enumerate(chunks):
+        ev, tr = decoder.decode(chunk.payload, 'evt3', 640, 480)
+        out += stream.process(ev, tr, token=i)
+        if i == len(chunks) // 4:
+            dropped += stream.assembler.drop_partial()
+        ev, tr = ref_decoder.decode(chunk.payload, 'evt3', 640, 480)
+        ref += reference.process(ev, tr, token=i)
+    out += stream.flush()
+    ref += reference.flush()
+    assert dropped == 1
+    partials = [o.scan.partial is not None for o in out if o.result is not None]
+    assert partials == [False, True]
+    for a, b in zip([o for o in out if o.result is not None],
+                    [o for o in ref if o.result is not None]):
+        np.testing.assert_array_equal(a.result.depth, b.result.depth)

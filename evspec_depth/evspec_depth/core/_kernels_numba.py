@@ -14,6 +14,9 @@ import numba
 import numpy as np
 
 STAT_FIRST, STAT_LAST, STAT_MEAN, STAT_ROBUST_MEAN = 0, 1, 2, 3
+GATE_MARGIN_US = 1e-5
+"""Slack [µs] of the decode's envelope-gate flags: a flag is 0 only where the exact gate
+(line-start table, which uniform starts match to 1e-6 µs) surely refuses."""
 
 _jit = numba.njit(cache=True, nogil=True, error_model='numpy')
 
@@ -586,6 +589,17 @@ def time_map_first(t, x, y, p, origin_us, window_us, width, height, out_time):
     Returns ``(used, out_of_bounds, outside_window, pixels_with_events)``.
     """
     out_time[:] = np.nan
+    return time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time)
+
+
+@_jit
+def time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time):
+    """:func:`time_map_first` into an existing map (NaN = none yet): the per-packet update.
+
+    Events may come in any number of chunks, in any order: a slot keeps its earliest time.
+    Returns the counts of these events ``(used, out_of_bounds, outside_window, new
+    pixels)``.
+    """
     used = 0
     oob = 0
     outside = 0
@@ -633,13 +647,19 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                        phase_even, phase_odd, scan_start_us, line_period_us, lines,
                        line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_norm2,
                        ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
-                       out_depth):
+                       out_depth, line_start, gate_offset, cos_min, out_gate):
     """:func:`decode_lines` in two vectorisable loops per row (same arithmetic, float64).
 
     Loop 1 writes each pixel's latency (block latency corrected for the pixel's distance
     when ``inverse_reflectance`` is not empty) into the row scratch ``pixel_latency``
     (W,) float64; loop 2 decodes with it. In one loop the per-pixel correction reads 9
     arrays and writes 3, more runtime alias checks than LLVM vectorises (2.6× slower).
+
+    ``out_gate`` (H, W) uint8 (size 0: skipped): 0 where the envelope's latency-law gate
+    surely refuses to move the pixel one line down (the first test of
+    :func:`envelope_lines`, with ``gate_offset`` = the law offset; from this pass's
+    residual, conservative by ``GATE_MARGIN_US``), 1 where it may pass — the envelope
+    then skips the zeros unread.
     """
     height, width = tmap.shape
     correct = inverse_reflectance.size > 0
@@ -662,16 +682,38 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
         else:
             for u in range(width):
                 pixel_latency[u] = latency[v, u]
+        if out_gate.size == 0:
+            for u in range(width):
+                tv = np.float64(tmap[v, u])
+                k, r = _pass_line(tv - pixel_latency[u], np.float64(phase_even[v, u]),
+                                  np.float64(phase_odd[v, u]), scan_start_us, period,
+                                  inv_period)
+                zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                    alpha, beta)
+                ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+                out_line[v, u] = np.int32(k) if ok else -1
+                out_resid[v, u] = r if ok else np.nan
+                out_depth[v, u] = zk if ok else np.nan
+            continue
         for u in range(width):
             tv = np.float64(tmap[v, u])
-            k, r = _pass_line(tv - pixel_latency[u], np.float64(phase_even[v, u]),
-                              np.float64(phase_odd[v, u]), scan_start_us, period, inv_period)
+            lat = pixel_latency[u]
+            pe = np.float64(phase_even[v, u])
+            po = np.float64(phase_odd[v, u])
+            k, r = _pass_line(tv - lat, pe, po, scan_start_us, period, inv_period)
             zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal, alpha,
                                 beta)
             ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
             out_line[v, u] = np.int32(k) if ok else -1
             out_resid[v, u] = r if ok else np.nan
             out_depth[v, u] = zk if ok else np.nan
+            # the envelope's gate from this pass, conservative by GATE_MARGIN_US
+            # (uniform line starts: the table differs from start + k·T by ≤ 1e-6 µs)
+            en = r + lat - gate_offset
+            odd = k - 2.0 * math.floor(k * 0.5) > 0.5
+            ep = en + period + ((po - pe) if odd else (pe - po))
+            out_gate[v, u] = 1 if (ok and k >= 1.0 and en > -GATE_MARGIN_US
+                                   and ep * cos_min <= en + GATE_MARGIN_US) else 0
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
@@ -932,19 +974,28 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, out):
+                   phase_odd, line_start, law_offset, cos_min, monotone, gate, out):
     """One lower-envelope pass (``core.surface_envelope``); ``out`` = new lines.
 
+    ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
+    pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
+    each neighbour's depth with the depth at which the line would be ``threshold`` lower
+    (one compare instead of a division) and evaluates the exact test only near it — the
+    same result. ``gate`` (H, W) uint8 (size 0 = none): pixels at 0 cannot pass the
+    latency-law gate (flags of :func:`decode_lines_split`) and are skipped unread.
     Returns how many pixels moved.
     """
     height, width = line.shape
     size = 2 * radius + 1
     buf = np.empty(size * size)
     changed = 0
+    gated = gate.size > 0
+    out[:, :] = line
     for v in range(height):
         for u in range(width):
+            if gated and gate[v, u] == 0:
+                continue
             k = line[v, u]
-            out[v, u] = k
             zi = np.float64(depth[v, u])
             if k < 0 or not (zi > 0):
                 continue
@@ -962,6 +1013,15 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             a = np.float64(ray_a[v, u])
             b = np.float64(ray_b[v, u])
             li = np.float64(k)
+            # depth at which this pixel would see line li − threshold: a neighbour is a
+            # suspect only beyond it (monotone law); a 1e-6 margin keeps the exact test
+            z_thr = -1.0
+            if monotone != 0:
+                bt = (li - threshold - line_centre) / line_focal
+                z_thr = (alpha + beta * bt) / (a + b * bt)
+            use_thr = z_thr > 0.0 and math.isfinite(z_thr)
+            z_lo = z_thr * (1.0 - 1e-6)
+            z_hi = z_thr * (1.0 + 1e-6)
             suspect = False
             for dv in range(-1, 2):
                 y = v + dv
@@ -972,6 +1032,9 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                     if (dv == 0 and du == 0) or x < 0 or x >= width:
                         continue
                     zj = np.float64(depth[y, x])
+                    if use_thr and ((monotone < 0 and zj < z_lo)
+                                    or (monotone > 0 and zj > z_hi)):
+                        continue
                     if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
                         continue
                     c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
@@ -1001,3 +1064,137 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                     out[v, u] = new
                     changed += 1
     return changed
+
+
+@_jit
+def second_layer(hist, min_votes, nearer, out):
+    """Per block the bin of its second depth layer (``latency_field.second_layer``).
+
+    ``hist`` (blocks, bins) int32; ``out`` (blocks,) int32 (-1 = none) is overwritten.
+    The same arithmetic as the numpy path: ±1-bin sums, the dominant bin ±2 masked, the
+    first maximum wins ties.
+    """
+    nblocks, n = hist.shape
+    smooth = np.empty(n, np.float64)
+    for b in range(nblocks):
+        total = 0
+        for i in range(n):
+            total += hist[b, i]
+        if total < min_votes:
+            out[b] = -1          # no bin sum of three can reach min_votes
+            continue
+        dom = 0
+        for i in range(n):
+            s = np.float64(hist[b, i])
+            if i > 0:
+                s += hist[b, i - 1]
+            if i < n - 1:
+                s += hist[b, i + 1]
+            smooth[i] = s
+            if s > smooth[dom]:
+                dom = i
+        second = 0
+        best = -np.inf
+        for i in range(n):
+            s = -1.0 if abs(i - dom) <= 2 else smooth[i]
+            if s > best:
+                best = s
+                second = i
+        if best >= min_votes:
+            out[b] = max(second, dom) if nearer else second
+        else:
+            out[b] = -1
+
+
+@_jit
+def fill_xyz(depth, ray_x, ray_y, out):
+    """Interleave ``x = Z·ray_x, y = Z·ray_y, z = Z`` float32 into ``out`` (H·W·3,).
+
+    One pass for a PointCloud2 buffer (NaN depth gives NaN points); numpy needs three
+    strided passes.
+    """
+    height, width = depth.shape
+    for v in range(height):
+        for u in range(width):
+            z = depth[v, u]
+            i = 3 * (v * width + u)
+            out[i] = z * ray_x[v, u]
+            out[i + 1] = z * ray_y[v, u]
+            out[i + 2] = z
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b, weight):
+    """Add ``weight`` (±1) to the two latency bins of one pixel (as :func:`block_hough`)."""
+    a0 = tv - scan_start_us - pe
+    a1 = tv - scan_start_us - po - line_period_us
+    f0 = a0 * inv_period
+    f1 = a1 * inv_period
+    i0 = int((f0 - math.floor(f0)) * nbins)
+    i1 = int((f1 - math.floor(f1)) * nbins)
+    if i0 >= nbins:
+        i0 = nbins - 1
+    if i1 >= nbins:
+        i1 = nbins - 1
+    hist[b, i0] += weight
+    hist[b, i1] += weight
+
+
+@_jit
+def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, out_time,
+                             phase_even, phase_odd, scan_start_us, line_period_us, block,
+                             nbx, row_step, hist, tsum, tcount):
+    """:func:`time_map_first_add` that also keeps the :func:`block_hough` votes current.
+
+    When a voting pixel (every ``row_step``-th column) gets its time or an earlier one,
+    its old votes are taken back and the new ones added, so ``hist`` / ``tsum`` /
+    ``tcount`` equal :func:`block_hough` of the map at every moment — bit for bit: the
+    counts are small integers in float32 and ``tsum`` adds float32 times in float64,
+    exact in any order. Returns the counts of :func:`time_map_first_add`.
+    """
+    used = 0
+    oob = 0
+    outside = 0
+    pixels = 0
+    window = np.uint64(math.ceil(window_us))
+    w = np.uint64(width)
+    h = np.uint64(height)
+    nbins = hist.shape[1]
+    inv_period = 1.0 / (2.0 * line_period_us)
+    step = np.uint64(row_step)
+    blk = np.uint64(block)
+    for i in range(t.size):
+        if p[i] == 0:
+            continue
+        xi = np.uint64(x[i])
+        yi = np.uint64(y[i])
+        if xi >= w or yi >= h:
+            oob += 1
+            continue
+        dt = t[i] - origin_us
+        if np.uint64(dt) >= window:        # negative dt wraps to a huge unsigned value
+            outside += 1
+            continue
+        rel = np.float32(dt)
+        j = yi * w + xi
+        cur = out_time[j]
+        if not cur <= rel:
+            fresh = cur != cur
+            if fresh:
+                pixels += 1
+            out_time[j] = rel
+            if xi % step == 0:
+                b = (yi // blk) * np.uint64(nbx) + xi // blk
+                pe = phase_even[yi, xi]
+                po = phase_odd[yi, xi]
+                if not fresh:
+                    _vote(cur, pe, po, scan_start_us, line_period_us, inv_period, nbins,
+                          hist, b, -1.0)
+                    tsum[b] -= cur
+                else:
+                    tcount[b] += 1
+                _vote(rel, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist,
+                      b, 1.0)
+                tsum[b] += rel
+        used += 1
+    return used, oob, outside, pixels

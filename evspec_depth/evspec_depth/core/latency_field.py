@@ -366,7 +366,7 @@ def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
     return hist
 
 
-def second_layer(depth_hist, min_votes, nearer=True):
+def second_layer(depth_hist, min_votes, nearer=True, backend=None):
     """Per block the inverse-depth bin of the layer that gets its own latency (-1 = none).
 
     The dominant bin ±2 is masked; the largest remaining bin (its ±1 neighbours summed)
@@ -375,6 +375,11 @@ def second_layer(depth_hist, min_votes, nearer=True):
     the surface with the tightest votes — a bright wall even where a dark twig in front of
     it has more pixels — so the thin near object is the one to re-decode.
     """
+    if resolve_backend(backend) == 'numba':
+        out = np.empty(depth_hist.shape[0], np.int32)
+        numba_kernels().second_layer(np.ascontiguousarray(depth_hist, np.int32),
+                                     float(min_votes), bool(nearer), out)
+        return out
     h = depth_hist.astype(np.float64)
     smooth = h.copy()
     smooth[:, 1:] += h[:, :-1]
@@ -392,16 +397,18 @@ def second_layer(depth_hist, min_votes, nearer=True):
 
 def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
                            alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0,
-                           row_step=1, per_pixel=True, backend=None):
+                           row_step=1, per_pixel=True, backend=None, votes=None):
     """Estimate the :class:`LatencyField` of one scan's time map (see the module docstring).
 
     ``model``: :class:`BlockModel` of the geometry; ``prior``: :class:`LatencyPrior`;
     ``time_offset_us``: added to every latency candidate before the floor rule (used by
     the trigger-less origin search); ``per_pixel``: also return the effective reflectance
-    field for the per-pixel distance correction.
+    field for the per-pixel distance correction; ``votes``: ``(hist, tsum, tcount)`` of
+    :func:`block_hough` when already counted (per packet, ``PartialTimeMap``).
     """
-    hist, tsum, tcount = block_hough(tmap, geometry, block, row_step=row_step,
-                                     backend=backend)
+    if votes is None:
+        votes = block_hough(tmap, geometry, block, row_step=row_step, backend=backend)
+    hist, tsum, tcount = votes
     nby, nbx = model.shape
     period = 2.0 * geometry.line_period_us
     votes = tcount.reshape(nby, nbx)
@@ -450,7 +457,8 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
     """
     nby, nbx = model.shape
     dh = depth_histogram(depth, block, nbx, nby, backend=backend)
-    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)), nearer)
+    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)), nearer,
+                             backend)
     nblocks = nby * nbx
     nan = np.full(nblocks, np.nan)
     if not (layer_bin >= 0).any():

@@ -30,6 +30,9 @@ from .backend import numba_kernels, resolve_backend
 from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map
 
 
+_NO_GATE = np.zeros((0, 0), np.uint8)
+
+
 class DepthConfigError(ValueError):
     """A depth configuration value outside its documented range (names the field)."""
 
@@ -133,6 +136,53 @@ class DepthResult:
         return int(np.count_nonzero(np.isfinite(self.depth)))
 
 
+class PartialTimeMap:
+    """The ``first`` time map of one scan, updated as its packets arrive (numba path).
+
+    ``time_us`` (H, W) float32 [µs since ``origin_us``] (NaN = none yet); counts as in
+    :class:`~.time_map.TimeMap`; ``votes``: the latency field's block votes of the map
+    so far (``block_hough``'s ``(hist, tsum, tcount)``, bit for bit); ``ms``: time spent
+    in :meth:`add` so far.
+    """
+
+    def __init__(self, estimator, origin_us):
+        g = estimator.geometry
+        self._width, self._height = int(g.width), int(g.height)
+        self.window_us = float(estimator.scan_window_us)
+        self.origin_us = int(origin_us)
+        self._flat = np.full(g.height * g.width, np.nan, np.float32)
+        self.time_us = self._flat.reshape(g.height, g.width)
+        self.used = self.out_of_bounds = self.outside_window = self.pixels = 0
+        self.ms = 0.0
+        # the latency field's block votes, kept current per packet (block_hough's layout)
+        c = estimator.config
+        self.block = int(c.latency_block_px)
+        self.row_step = int(c.latency_step)
+        nby, nbx = estimator.block_model.shape
+        self._nbx = nbx
+        self._geometry = g
+        self.votes = (np.zeros((nby * nbx, lf.HOUGH_BINS), np.float32),
+                      np.zeros(nby * nbx, np.float64), np.zeros(nby * nbx, np.int32))
+
+    def add(self, events):
+        """Fold a chunk of the scan's events (``EVENT_DTYPE``) into the map."""
+        if not events.size:
+            return
+        t0 = time.perf_counter()
+        g = self._geometry
+        hist, tsum, tcount = self.votes
+        used, oob, outside, pixels = numba_kernels().time_map_first_add_votes(
+            events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
+            self.window_us, self._width, self._height, self._flat, g.phase_even_us,
+            g.phase_odd_us, g.scan_start_us, g.line_period_us, self.block, self._nbx,
+            self.row_step, hist, tsum, tcount)
+        self.used += int(used)
+        self.out_of_bounds += int(oob)
+        self.outside_window += int(outside)
+        self.pixels += int(pixels)
+        self.ms += 1e3 * (time.perf_counter() - t0)
+
+
 class DepthEstimator:
     """Depth from the events of one scan for a calibrated camera + raster projector."""
 
@@ -152,6 +202,7 @@ class DepthEstimator:
         self.scan_window_us = float(c.scan_window_us or self.geometry.frame_period_us)
         self._scratch = None
         self._uniform_starts = ln._uniform_starts(self.geometry)
+        self._monotone = se.line_depth_monotonicity(self.geometry)
 
     def _buffers(self):
         """Scratch arrays of the numba path, allocated once and reused by every scan."""
@@ -168,6 +219,7 @@ class DepthEstimator:
                 'off_pixels': np.empty((height * width, 2), np.int32),
                 'fit_row': np.empty(width, np.float64),
                 'support_row': np.empty(width, np.int32),
+                'gate': np.empty((height, width), np.uint8),
             }
         return self._scratch
 
@@ -250,26 +302,74 @@ class DepthEstimator:
         tm.pixels = int(pixels)
         return tm
 
+    def open_time_map(self, origin_us):
+        """Start a :class:`PartialTimeMap` for a scan at ``origin_us`` (None if unsupported).
+
+        Only the numba ``first`` statistic is built packet by packet (its result does not
+        depend on how the events are chunked); other configurations return None and the
+        caller keeps :meth:`depth_from_events`.
+        """
+        if not self.incremental_time_map:
+            return None
+        return PartialTimeMap(self, origin_us)
+
+    @property
+    def incremental_time_map(self):
+        """Tell whether this configuration builds time maps packet by packet."""
+        return self.backend == 'numba' and self.config.time_statistic == 'first'
+
+    def accepts_partial(self, partial, origin_us):
+        """Tell whether ``partial`` was built for ``origin_us`` under the current config."""
+        return (partial is not None and self.incremental_time_map
+                and partial.origin_us == int(origin_us)
+                and partial.window_us == self.scan_window_us
+                and partial.time_us.shape == self.geometry.shape)
+
+    def depth_from_partial(self, partial, time_offset_us=0.0, power=1.0):
+        """Return the :class:`DepthResult` of a scan whose time map was built per packet.
+
+        The same result as :meth:`depth_from_events` on all the scan's events;
+        ``ms['time_map']`` is the time the per-packet updates took in total (spent while
+        the scan was arriving, not at its close).
+        """
+        c = self.config
+        votes = partial.votes if (partial.block, partial.row_step) == \
+            (c.latency_block_px, c.latency_step) else None
+        result = self.depth_from_time_map(partial.time_us, time_offset_us, power,
+                                          pixels_with_events=partial.pixels, votes=votes)
+        result.ms['time_map'] = 0.0
+        result.ms['time_map_incremental'] = partial.ms
+        result.ms['total'] = result.ms['depth']
+        result.stats.update(events_used=partial.used,
+                            events_out_of_bounds=partial.out_of_bounds,
+                            events_outside_window=partial.outside_window)
+        return result
+
     def prior_for(self, power=1.0):
         """Return the latency prior with the projector ``power`` in the brightest surface."""
         if power is None or power == 1.0 or not 0.0 < power <= 1.0:
             return self.prior
         return replace(self.prior, reflectance_max=self.prior.reflectance_max * float(power))
 
-    def latency_field(self, tmap, time_offset_us=0.0, power=1.0):
-        """Return the :class:`~.latency_field.LatencyField` of a time map."""
+    def latency_field(self, tmap, time_offset_us=0.0, power=1.0, votes=None):
+        """Return the :class:`~.latency_field.LatencyField` of a time map.
+
+        ``votes``: the block votes when already counted (:class:`PartialTimeMap`).
+        """
         c = self.config
         return lf.estimate_latency_field(tmap, self.geometry, self.block_model,
                                          self.prior_for(power),
                                          c.latency_block_px, time_offset_us=time_offset_us,
                                          row_step=c.latency_step,
-                                         per_pixel=c.per_pixel_latency, backend=self.backend)
+                                         per_pixel=c.per_pixel_latency, backend=self.backend,
+                                         votes=votes)
 
     def depth_from_time_map(self, tmap, time_offset_us=0.0, power=1.0,
-                            pixels_with_events=None):
+                            pixels_with_events=None, votes=None):
         """Return the :class:`DepthResult` of a time map (H, W) float32 [µs since origin].
 
-        ``pixels_with_events``: the count when the caller knows it (else counted here).
+        ``pixels_with_events``: the count when the caller knows it (else counted here);
+        ``votes``: the latency field's block votes when already counted.
         """
         c = self.config
         g = self.geometry
@@ -278,9 +378,10 @@ class DepthEstimator:
         fast = self.backend == 'numba'
         ms = {}
         t = time.perf_counter()
-        field_ = self.latency_field(tmap, time_offset_us, power)
+        field_ = self.latency_field(tmap, time_offset_us, power, votes)
         ms['latency'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
+        self._gate_valid = False
         if fast:
             line_int, resid, depth0 = self._decode(tmap, field_, prior)
         else:
@@ -297,12 +398,16 @@ class DepthEstimator:
             if layer_blocks:
                 relabelled = ln.redecode_layer(tmap, depth0, line_int, resid, layer, g,
                                                c.latency_block_px, prior, self.backend)
+                if relabelled and self._gate_valid:
+                    self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         moved = 0
         if c.envelope:
+            gate = self._buffers()['gate'] if self._gate_valid else None
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
-                                         backend=self.backend)
+                                         backend=self.backend, monotone=self._monotone,
+                                         gate=gate)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -349,8 +454,27 @@ class DepthEstimator:
             g.phase_even_us, g.phase_odd_us, g.scan_start_us, g.line_period_us,
             int(g.lines), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
             g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, b['row_latency'],
-            line_int, b['resid'], b['depth0'])
+            line_int, b['resid'], b['depth0'], g.line_start_us, float(prior.offset_us),
+            float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE)
+        self._gate_valid = self._gate_wanted()
         return line_int, b['resid'], b['depth0']
+
+    use_envelope_gate = True
+    """Let the decode flag the pixels the envelope can skip (False: the envelope tests all;
+    the same result, tests compare both)."""
+
+    def _gate_wanted(self):
+        return bool(self.config.envelope and self.use_envelope_gate)
+
+    def _open_gate_in_layer_blocks(self, layer):
+        """Set the envelope gate to 1 (examine exactly) in blocks the layer re-decoded."""
+        g = self.geometry
+        block = self.config.latency_block_px
+        nby, nbx = self.block_model.shape
+        blocks = (layer.bin >= 0) & np.isfinite(layer.latency_us)
+        mask = np.repeat(np.repeat(blocks.reshape(nby, nbx), block, 0), block, 1)
+        gate = self._buffers()['gate']
+        gate[mask[:g.height, :g.width]] = 1
 
     def refine_finish(self, line_int, min_support):
         """Sub-line fit (when ``refine``), support filter and triangulation in one kernel.
