@@ -79,7 +79,8 @@ class DriverRecorder:
         self._packet = store.types['evspec_msgs/msg/EventPacket']
         self._header = store.types['std_msgs/msg/Header']
         self._time = store.types['builtin_interfaces/msg/Time']
-        # the QoS driver_node offers (ros_utils.events_qos(100) / latched_qos(16) / (1))
+        # the QoS driver_node offered when these were generated (events_qos(100), keep last
+        # 16 for rig_state — now 1000, ros_utils.RIG_STATE_DEPTH —, latched_qos(1))
         writer.add_topic('/events', 'evspec_msgs/msg/EventPacket',
                          QosProfile('best_effort', 'volatile', 'keep_last', 100))
         writer.add_topic('/rig_state', 'evspec_msgs/msg/RigState',

@@ -40,7 +40,7 @@ from evspec_driver.conversions import PacketFormatError, packet_words
 from evspec_driver.core.calibration import load_calibration
 from evspec_driver.ros_utils import (SENSOR_QOS, declare_bool, declare_float, declare_int,
                                      declare_str, diagnostic_array, events_qos, latched_qos,
-                                     reliable_qos, run_node)
+                                     reliable_qos, rig_state_qos, run_node)
 from evspec_msgs.msg import EventPacket, RigState
 
 try:  # the ROS event-camera ecosystem's packet (metavision_driver); optional
@@ -128,7 +128,8 @@ class DepthNode(Node):
         if EcosystemEventPacket is not None and self.node_config.event_camera_topic:
             self.create_subscription(EcosystemEventPacket, self.node_config.event_camera_topic,
                                      self._on_events, events_qos(100))
-        self.create_subscription(RigState, 'rig_state', self._on_rig_state, latched_qos(16))
+        self.create_subscription(RigState, 'rig_state', self._on_rig_state,
+                                 rig_state_qos())
         self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info,
                                  latched_qos(1))
         self.create_subscription(Image, 'spectral/rgb', self._on_rgb, reliable_qos(1))

@@ -34,7 +34,8 @@ from evspec_driver.core.event_sources import (PROJECTOR_FLASH, PROJECTOR_MODE_NA
                                               PROJECTOR_OFF, PROJECTOR_SCAN, BagEventSource,
                                               BagPacket, RecordingSource, RigSnapshot)
 from evspec_driver.ros_utils import (declare_bool, declare_float, declare_int, declare_str,
-                                     diagnostic_array, events_qos, latched_qos, run_node)
+                                     diagnostic_array, events_qos, latched_qos, rig_state_qos,
+                                     run_node)
 from evspec_msgs.msg import EventPacket, RigState
 from evspec_msgs.srv import GetBiases, SetBias, SetProjector
 
@@ -92,7 +93,7 @@ class DriverNode(Node):
         self.state = self._initial_state()
 
         self._events_pub = self.create_publisher(EventPacket, 'events', events_qos(100))
-        self._state_pub = self.create_publisher(RigState, 'rig_state', latched_qos(16))
+        self._state_pub = self.create_publisher(RigState, 'rig_state', rig_state_qos())
         self._camera_info_pub = self.create_publisher(CameraInfo, 'camera_info', latched_qos(1))
         self._projector_info_pub = self.create_publisher(CameraInfo, 'projector/camera_info',
                                                          latched_qos(1))

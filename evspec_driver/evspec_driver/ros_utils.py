@@ -3,6 +3,7 @@
 This is ROS code: it lives outside ``core`` on purpose.
 """
 
+import faulthandler
 import signal
 import sys
 
@@ -60,6 +61,17 @@ def latched_qos(depth=1):
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
+RIG_STATE_DEPTH = 1000
+"""History of ``rig_state`` on both ends: a sweep changes the rig ~30 times a second and a
+node that falls behind (a loaded machine, bag replay) must still see every change — with
+16, a replayed sweep lost its middle bands behind the final SCAN state."""
+
+
+def rig_state_qos():
+    """Return the ``rig_state`` QoS: reliable, transient local, keep last 1000 (~100 kB)."""
+    return latched_qos(RIG_STATE_DEPTH)
+
+
 def reliable_qos(depth=10):
     """Return QoS for low-rate products (cubes, masks): reliable, volatile, keep last N."""
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
@@ -96,6 +108,8 @@ def run_node(node_factory, args=None, program=None):
     parameter, calibration or file, or an ``OSError`` such as a missing file) ends the
     program with exit code 2 and one line on stderr naming the problem, not a traceback.
     """
+    # A crash in native code (DDS, OpenCV, numba) prints every thread's Python stack.
+    faulthandler.enable()
     rclpy.init(args=args)
     node = None
     # SIGTERM (e.g. from a process supervisor) ends the spin like Ctrl-C does.

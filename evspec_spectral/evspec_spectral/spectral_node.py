@@ -36,8 +36,8 @@ from evspec_driver.conversions import PacketFormatError, packet_words
 from evspec_driver.core.calibration import load_calibration
 from evspec_driver.core.event_sources import PROJECTOR_MODE_NAMES, snapshot_from_rig_state
 from evspec_driver.ros_utils import (declare_bool, declare_float, declare_int, declare_str,
-                                     diagnostic_array, events_qos, latched_qos, reliable_qos,
-                                     run_node)
+                                     diagnostic_array, events_qos, reliable_qos,
+                                     rig_state_qos, run_node)
 from evspec_msgs.action import SpectralSweep
 from evspec_msgs.msg import EventPacket, MultispectralCube, RigState
 from evspec_msgs.srv import SetBias, SetProjector
@@ -150,7 +150,8 @@ class SpectralNode(Node):
         if EcosystemEventPacket is not None and self.config.event_camera_topic:
             self.create_subscription(EcosystemEventPacket, self.config.event_camera_topic,
                                      self._on_events, events_qos(500))
-        self.create_subscription(RigState, 'rig_state', self._on_rig_state, latched_qos(16))
+        self.create_subscription(RigState, 'rig_state', self._on_rig_state,
+                                 rig_state_qos())
         self.tracker = None
         if self.config.mode == 'replay':
             self.tracker = ReplaySweepTracker(self.width, self.height, self.flash_period_us,

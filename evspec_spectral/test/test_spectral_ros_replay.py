@@ -11,7 +11,7 @@ from evspec_driver.core import calibration as cal
 from evspec_driver.core import scenes
 from evspec_driver.core.event_sources import PROJECTOR_FLASH, PROJECTOR_SCAN, RigSnapshot
 from evspec_driver.core.virtual_rig import VirtualRig
-from evspec_driver.ros_utils import events_qos, latched_qos
+from evspec_driver.ros_utils import events_qos, rig_state_qos
 from evspec_msgs.msg import EventPacket, MultispectralCube, RigState
 from evspec_spectral.core import evaluation, program, rig_runner
 from evspec_spectral.core.assembly import SweepAssembler
@@ -64,24 +64,32 @@ def test_tracker_rebuilds_the_goal_from_states_alone():
     assert all(s.flashes == 1 for s in merged.steps.values())
 
 
-def test_replay_mode_publishes_a_cube_without_calling_the_driver(ros):
+def _replay(ros, segments, states_first=False):
+    """Play ``segments`` to a replay-mode spectral node; return (node, cubes received).
+
+    ``states_first``: publish every rig state before the node spins once, as when a loaded
+    node falls behind the player (the states wait in the DDS history).
+    """
     from evspec_spectral.spectral_node import SpectralNode
-    goal, segments = record_sweep()
     namespace = f'/spectral_replay_{uuid.uuid4().hex[:8]}'     # domains may be shared
     spectral = ros.add(SpectralNode(context=ros.context, namespace=namespace,
                                     parameter_overrides=[Parameter('mode', value='replay'),
                                                          Parameter('replay_idle_s', value=5.0)]))
     player = ros.add(Node('replay_player', context=ros.context, namespace=namespace))
-    states = player.create_publisher(RigState, 'rig_state', latched_qos(16))
+    states = player.create_publisher(RigState, 'rig_state', rig_state_qos())
     packets = player.create_publisher(EventPacket, 'events', events_qos(100))
     cubes = []
     player.create_subscription(MultispectralCube, 'spectral/cube', cubes.append, 5)
     assert ros.spin_until(lambda: packets.get_subscription_count() > 0 and
                           states.get_subscription_count() > 0, 5.0)
     stamp = player.get_clock().now().to_msg()
+    if states_first:
+        for snapshot, _ in segments:
+            states.publish(rig_state_msg(snapshot, stamp, 'evspec_camera_optical_frame'))
     seq = 0
     for snapshot, frames in segments:
-        states.publish(rig_state_msg(snapshot, stamp, 'evspec_camera_optical_frame'))
+        if not states_first:
+            states.publish(rig_state_msg(snapshot, stamp, 'evspec_camera_optical_frame'))
         ros.spin_for(0.01)
         for frame in frames:
             msg = EventPacket(height=480, width=640, seq=seq, encoding='evt3')
@@ -91,6 +99,12 @@ def test_replay_mode_publishes_a_cube_without_calling_the_driver(ros):
             seq += 1
             ros.spin_for(0.01)
     assert ros.spin_until(lambda: cubes, 10.0), spectral.counters
+    return spectral, cubes
+
+
+def test_replay_mode_publishes_a_cube_without_calling_the_driver(ros):
+    goal, segments = record_sweep()
+    spectral, cubes = _replay(ros, segments)
     cube = cubes[-1]
     assert list(cube.band_names) == ['R', 'G', 'B'] and cube.sweep_bias == 'bias_pr'
     values = np.frombuffer(cube.reflectance, np.float32).reshape(3, 480, 640)
@@ -98,3 +112,14 @@ def test_replay_mode_publishes_a_cube_without_calling_the_driver(ros):
     assert np.isfinite(values[:, y0 + 2:y0 + h - 2, x0 + 2:x0 + w - 2]).mean() > 0.9
     assert np.isnan(values[:, 0, 0]).all()                       # outside the ROI: none
     assert spectral.counters['replay_sweeps'] == 1 and spectral.counters['sweeps_ok'] == 0
+
+
+def test_replay_keeps_every_rig_state_when_the_node_falls_behind(ros):
+    # 8 steps x 3 bands: ~30 rig states queue up before the node spins; a history of 16
+    # kept only the last ones (the final SCAN state among them) and the sweep lost bands
+    goal, segments = record_sweep(steps=8)
+    assert len(segments) > 16
+    spectral, cubes = _replay(ros, segments, states_first=True)
+    cube = cubes[-1]
+    assert list(cube.band_names) == ['R', 'G', 'B'], spectral.counters
+    assert spectral.counters['replay_sweeps'] == 1
