@@ -32,6 +32,12 @@ if [[ ${1:-} != --underlay-only && -f $_evspec_root/install/setup.bash ]]; then
   fi
 fi
 
+# ros2cli has no PyPI wheels: without a real `ros2`, scripts/bin/ros2 gives `ros2 run` and
+# `ros2 pkg executables` (the documented way to start every node and tool).
+if ! command -v ros2 >/dev/null 2>&1; then
+  case ":$PATH:" in *":$_evspec_root/scripts/bin:"*) ;; *) export PATH="$_evspec_root/scripts/bin:$PATH" ;; esac
+fi
+
 # DDS stays on this machine: without this Fast DDS multicasts discovery onto the LAN.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42}

@@ -43,6 +43,8 @@ OUTPUT_TOPICS = ('depth/image', 'depth/camera_info', 'spectral/cube', 'spectral/
                  'segmentation/labels', 'segmentation/overlay', 'rig_state', 'camera_info',
                  '/diagnostics')
 SAMPLE_BAG = Path('bags') / 'masoala_canopy'
+REPLAY_RATE = 0.5
+"""Default driver time factor of the bag replay (``--rate``)."""
 LIVE_CANOPY = {'scene': 'canopy', 'seed': 21, 'distance_m': 0.9}
 CHART = {'scene': 'color_chart', 'seed': 0, 'distance_m': 0.6}
 RGB_GOAL = {'sweep_bias': 'bias_pr', 'start': 1800, 'stop': 975, 'steps': 30, 'flashes': 2}
@@ -195,11 +197,11 @@ def _executable(package, name):
     return os.path.join(get_package_prefix(package), 'lib', package, name)
 
 
-def _start(package, exe, params, env, log_dir):
+def _start(package, exe, params, env, log_path):
     command = [_executable(package, exe)]
     if params:
         command += ['--ros-args'] + [a for k, v in params.items() for a in ('-p', f'{k}:={v}')]
-    log = open(log_dir / f'{exe}.log', 'wb')
+    log = open(log_path, 'wb')
     return subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
@@ -300,9 +302,10 @@ def _iou(observer, truth_labels):
 def _node_figures(observer):
     keys = {'evspec_depth': ('scans', 'scans_per_s', 'fill_rate', 'processing_ms_median',
                              'processing_ms_p95', 'latency_ms_median', 'latency_ms_p95',
-                             'dropped_scans', 'bad_packets', 'empty_scans', 'resets'),
+                             'dropped_scans', 'lost_packets', 'bad_packets', 'empty_scans',
+                             'resets'),
             'evspec_spectral': ('cubes', 'replay_sweeps', 'sweeps_ok', 'sweeps_failed',
-                                'bad_packets', 'last_result'),
+                                'lost_packets', 'bad_packets', 'last_result'),
             'evspec_segmentation': ('paired', 'published', 'latency_ms', 'segments',
                                     'unpaired_colour', 'unpaired_depth', 'size_mismatch',
                                     'queue_dropped', 'fraction_background', 'fraction_leaf',
@@ -379,7 +382,7 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     summary = {'phase': name, 'source': 'live virtual rig' if live else str(args.bag)}
     if live:
         driver = {'backend': 'sim', 'scene': scene['scene'], 'seed': scene['seed'],
-                  'scene_distance_m': scene['distance_m'], 'rate': args.rate}
+                  'scene_distance_m': scene['distance_m'], 'rate': args.rate or 1.0}
         truth_depth, truth_labels, lit = _render_truth(calibration, scene['scene'],
                                                        scene['seed'], scene['distance_m'])
         summary['scene'] = scene
@@ -387,10 +390,11 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     else:
         truth_depth, truth_labels, lit, expected_s = _bag_truth(args.bag)
         # started last, after the other nodes report; the delay lets DDS match them first
+        rate = args.rate or REPLAY_RATE
         driver = {'backend': 'bag', 'input_path': str(Path(args.bag).resolve()),
-                  'rate': args.rate, 'loop': False, 'wait_for_subscribers': 2,
+                  'rate': rate, 'loop': False, 'wait_for_subscribers': 2,
                   'start_delay_s': 1.0}
-        expected_s = expected_s / args.rate
+        expected_s = expected_s / rate
     # generous timeouts: on a loaded 2-core machine the rig simulation runs slower than real time
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
@@ -415,7 +419,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
             if exe == 'driver_node':   # the source last: nothing it sends is missed
                 _wait(lambda: consumers <= observer.reporting(), args.startup_timeout_s,
                       progress, lambda: 0.01, lambda: f'{name}: starting nodes')
-            processes[exe] = _start(NODE_NAMES[exe], exe, params, env, log_dir)
+            processes[exe] = _start(NODE_NAMES[exe], exe, params, env,
+                                    log_dir / f'{name}_{exe}.log')
         up = _wait(lambda: expected <= observer.reporting(), args.startup_timeout_s, progress,
                    lambda: 0.02, lambda: f'{name}: starting nodes '
                    f'({len(observer.reporting() & expected)}/{len(expected)} reporting)')
@@ -517,8 +522,11 @@ def build_parser():
     parser.add_argument('--live', action='store_true',
                         help='canopy phase on the live virtual rig instead of the bag')
     parser.add_argument('--phases', default='canopy,chart', help='comma-separated subset')
-    parser.add_argument('--rate', type=float, default=1.0,
-                        help="driver time factor (bag replay / live rig)")
+    parser.add_argument('--rate', type=float, default=None,
+                        help='driver time factor; default 1 on the live rig, '
+                             f'{REPLAY_RATE:g} on bag replay (the flood flashes of the '
+                             'recorded sweep, 18 Mev/s, overrun 2 cores at 1: lost '
+                             'packets)')
     parser.add_argument('--scans', type=int, default=8,
                         help='live: depth images before the sweep starts')
     parser.add_argument('--scan-seconds', type=float, default=4.0)
