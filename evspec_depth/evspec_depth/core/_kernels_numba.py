@@ -918,7 +918,9 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         rejected += row_rejected
         valid += row_valid
     # refit, without the off pixels, every pixel whose window holds one (the column
-    # code's second fit; windows without an off pixel keep their first fit)
+    # code's second fit; windows without an off pixel keep their first fit). off_mask bit
+    # 1 = off pixel, bit 2 = refitted already (a pixel near several off pixels is
+    # refitted once: the fit depends only on the complete off set)
     for i in range(nflag):
         v0 = flagged[i, 0]
         u = flagged[i, 1]
@@ -927,13 +929,16 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         while e + 1 < min(v0 + 2 * half + 1, height) and run_start[e + 1, u] == s:
             e += 1
         for v in range(max(v0 - half, s), min(v0 + half, e) + 1):
+            if off_mask[v, u] & 2:
+                continue
+            off_mask[v, u] |= 2
             lo = max(v - half, s)
             hi = min(v + half, e)
             c = 0.0
             sv = 0.0
             skk = 0.0
             for j in range(lo, hi + 1):
-                w = 1.0 - off_mask[j, u]
+                w = 1.0 - (off_mask[j, u] & 1)
                 c += w
                 sv += w * (j - s)
                 skk += w * line[j, u]
@@ -945,7 +950,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 cvv = 0.0
                 cvk = 0.0
                 for j in range(lo, hi + 1):
-                    w = 1.0 - off_mask[j, u]
+                    w = 1.0 - (off_mask[j, u] & 1)
                     dj = (j - s) - mv
                     cvv += w * dj * dj
                     cvk += w * dj * (line[j, u] - mk)
@@ -962,13 +967,46 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
             out_depth[v, u] = z if keep else np.nan
             valid += (1 if keep else 0) - (1 if was else 0)
     for i in range(nflag):
-        off_mask[flagged[i, 0], flagged[i, 1]] = 0
+        v0 = flagged[i, 0]
+        u = flagged[i, 1]
+        for v in range(max(v0 - half, 0), min(v0 + half, height - 1) + 1):
+            off_mask[v, u] = 0
     return rejected, valid, nflag
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
     return line_centre + line_focal * (alpha - z * ray_a) / (z * ray_b - beta)
+
+
+@_jit
+def _select_kth(buf, n, k):
+    """Return the ``k``-th smallest (0-based) of ``buf[:n]``, reordering ``buf[:n]`` in place.
+
+    Hoare's selection: expected O(n), no allocation (``np.sort`` copies per call).
+    """
+    lo, hi = 0, n - 1
+    while lo < hi:
+        pivot = buf[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while buf[i] < pivot:
+                i += 1
+            while buf[j] > pivot:
+                j -= 1
+            if i <= j:
+                tmp = buf[i]
+                buf[i] = buf[j]
+                buf[j] = tmp
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return buf[k]
+    return buf[k]
 
 
 @_jit
@@ -1013,6 +1051,9 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             a = np.float64(ray_a[v, u])
             b = np.float64(ray_b[v, u])
             li = np.float64(k)
+            # same surface: |zi / zj − 1| < rel_tol, i.e. z_near < zj < z_far
+            z_near = zi / (1.0 + rel_tol)
+            z_far = zi / (1.0 - rel_tol) if rel_tol < 1.0 else math.inf
             # depth at which this pixel would see line li − threshold: a neighbour is a
             # suspect only beyond it (monotone law); a 1e-6 margin keeps the exact test
             z_thr = -1.0
@@ -1035,18 +1076,28 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                     if use_thr and ((monotone < 0 and zj < z_lo)
                                     or (monotone > 0 and zj > z_hi)):
                         continue
-                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                    if line[y, x] < 0 or not (zj > z_near and zj < z_far):
                         continue
                     c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
                     if li - c > threshold:
                         suspect = True
             if not suspect:
                 continue
+            # the window's candidates: with a monotone law the line is a monotone function
+            # of depth, so the quantile of the lines is the line of the depth quantile —
+            # select among depths (no division per neighbour), one line at the end
             n = 0
             for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-                for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                x0, x1 = max(u - radius, 0), min(u + radius + 1, width)
+                if monotone != 0:
+                    for x in range(x0, x1):     # branch-free: write, count if it belongs
+                        zj = np.float64(depth[y, x])
+                        buf[n] = zj
+                        n += np.int64((zj > z_near) & (zj < z_far) & (line[y, x] >= 0))
+                    continue
+                for x in range(x0, x1):
                     zj = np.float64(depth[y, x])
-                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                    if line[y, x] < 0 or not (zj > z_near and zj < z_far):
                         continue
                     c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
                     if math.isfinite(c):
@@ -1054,8 +1105,28 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                         n += 1
             if n < min_count:
                 continue
-            vals = np.sort(buf[:n])
-            ref = vals[int(math.floor(quantile * (n - 1)))]
+            rank = int(math.floor(quantile * (n - 1)))
+            if use_thr:
+                # exact pre-test without the selection: the reference is more than
+                # `threshold` below only if more than `rank` candidates lie beyond z_thr
+                # (z_lo / z_hi: with the margin). The quantile is then one of those: keep
+                # only them (in place, branch-free) and select among fewer.
+                beyond = 0
+                for i in range(n):
+                    zj = buf[i]
+                    buf[beyond] = zj
+                    beyond += np.int64((zj > z_lo) if monotone < 0 else (zj < z_hi))
+                if beyond <= rank:
+                    continue
+                n = beyond
+            if monotone < 0:        # smallest lines = largest depths
+                ref = _line_at_depth(_select_kth(buf, n, n - 1 - rank), a, b, line_centre,
+                                     line_focal, alpha, beta)
+            elif monotone > 0:
+                ref = _line_at_depth(_select_kth(buf, n, rank), a, b, line_centre,
+                                     line_focal, alpha, beta)
+            else:
+                ref = _select_kth(buf, n, rank)
             if li - ref > threshold:
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
                 pn = phase_odd[v, u] if new % 2 else phase_even[v, u]

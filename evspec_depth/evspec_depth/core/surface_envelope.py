@@ -56,8 +56,10 @@ def line_at_depth(geometry, depth, sel=(slice(None),)):
 
 
 def _same_surface(zi, zj, rel_tol):
-    with np.errstate(divide='ignore', invalid='ignore'):
-        return np.isfinite(zj) & (zj > 0) & (np.abs(zi / zj - 1.0) < rel_tol)
+    """Tell where ``|zi / zj − 1| < rel_tol`` (``zi > 0``), as bounds on ``zj``."""
+    z_far = zi / (1.0 - rel_tol) if rel_tol < 1.0 else np.inf
+    with np.errstate(invalid='ignore'):
+        return (zj > zi / (1.0 + rel_tol)) & (zj < z_far)
 
 
 def _pass_time_numpy(g, line, sel):
@@ -156,7 +158,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     use_numba = resolve_backend(backend) == 'numba'
     if use_numba and monotone is None:
         monotone = line_depth_monotonicity(g)
-    for _ in range(int(iterations)):
+    visit = gate
+    for iteration in range(int(iterations)):
         if use_numba:
             new = np.empty_like(line)
             changed = int(numba_kernels().envelope_lines(
@@ -164,7 +167,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                int(monotone), gate if gate is not None else _NO_GATE, new))
+                int(monotone), visit if visit is not None else _NO_GATE, new))
         else:
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
                                                 float(quantile), float(threshold),
@@ -179,4 +182,21 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         if gate is not None:
             gate[v, u] = 1          # re-examined exactly in the next pass
         total += changed
+        if use_numba and iteration + 1 < int(iterations):
+            visit = _near_moved(moved, int(radius), gate)
     return total
+
+
+def _near_moved(moved, radius, gate):
+    """Pixels the next pass must visit: within ``radius`` of a pixel just moved (uint8).
+
+    A pixel's decision reads only its ``(2 radius + 1)²`` window, so where nothing in the
+    window moved the next pass decides as this one did (it did not move): skipping it is
+    exact. ``gate`` (or None) still excludes pixels the latency law refuses.
+    """
+    import cv2
+    size = 2 * radius + 1
+    near = cv2.dilate(moved.view(np.uint8), np.ones((size, size), np.uint8))
+    if gate is not None:
+        np.minimum(near, gate, out=near)
+    return near
