@@ -124,10 +124,13 @@ class DepthNode(Node):
         self._points_pub = self.create_publisher(PointCloud2, 'depth/points', SENSOR_QOS)
         self._info_pub = self.create_publisher(CameraInfo, 'depth/camera_info', SENSOR_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(100))
+        # 500 packets (0.5 s of stream) of reader history, as spectral_node: the callback
+        # only queues, but the worker's Python stretches hold the GIL; 100 lost packets on
+        # a loaded replay
+        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(500))
         if EcosystemEventPacket is not None and self.node_config.event_camera_topic:
             self.create_subscription(EcosystemEventPacket, self.node_config.event_camera_topic,
-                                     self._on_events, events_qos(100))
+                                     self._on_events, events_qos(500))
         self.create_subscription(RigState, 'rig_state', self._on_rig_state,
                                  rig_state_qos())
         self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info,
