@@ -103,6 +103,41 @@ def test_latency_field_recovers_a_constant_latency(calib, estimator, latency):
     assert np.all(np.abs(fld.block_us[fld.ambiguous] - latency) < 2.0)   # ... resolved
 
 
+def test_block_resolution_numba_equals_numpy_bit_for_bit(calib, estimator, plane_frames):
+    """The one-kernel block resolution (peaks, floor rule, neighbours) vs the numpy path."""
+    frames, _ = plane_frames
+    g = estimator.geometry
+    model = estimator.block_model
+    nby, nbx = model.shape
+    period = 2.0 * g.line_period_us
+    rng = np.random.default_rng(5)
+    f = frames[1]
+    base = estimator.time_map(f.events, int(f.triggers['t'][0])).time_us
+    ambiguous_seen = 0
+    for trial in range(6):
+        tmap = base + np.float32(rng.uniform(0.0, 40.0))
+        tmap[rng.random(tmap.shape) < 0.3 * (trial % 3)] = np.nan    # sparse / empty blocks
+        hist, tsum, tcount = lf.block_hough(tmap, g, 16, row_step=4)
+        if trial == 5:
+            hist = rng.integers(0, 6, hist.shape).astype(np.float32)  # many ties
+        votes = tcount.reshape(nby, nbx)
+        tmean = np.where(votes > 0, tsum.reshape(nby, nbx) / np.maximum(votes, 1), 0.0)
+        d2 = rng.uniform(0.1, 4.0, (nby, nbx))
+        for radius, offset in ((3, 0.0), (2, -5.0), (0, 3.7)):
+            for kwargs in ({'block_time_us': tmean}, {'distance2_m2': d2}):
+                got = [lf.resolve_blocks(hist, votes, None, model, estimator.prior, period, 2,
+                                         0.7, radius, offset, backend, **kwargs)
+                       for backend in BACKENDS]
+                np.testing.assert_array_equal(got[0][0], got[1][0])
+                np.testing.assert_array_equal(got[0][1], got[1][1])
+                ambiguous_seen += int(got[0][1].sum())
+        fields = [DepthEstimator(calib, DepthConfig(backend=b)).latency_field(tmap)
+                  for b in BACKENDS]
+        for name in ('pixel_us', 'block_us', 'ambiguous', 'inverse_reflectance'):
+            np.testing.assert_array_equal(getattr(fields[0], name), getattr(fields[1], name))
+    assert ambiguous_seen > 100
+
+
 def test_latency_floor_picks_the_multiple_of_two_line_periods(calib):
     prior = lf.LatencyPrior(5.0, (2.0,), reflectance_max=1.0, tolerance_us=4.0)
     assert prior.floor_us(np.array(1.0)) == pytest.approx(7.0)

@@ -1198,3 +1198,204 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
                 tsum[b] += rel
         used += 1
     return used, oob, outside, pixels
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _mod_like_numpy(a, b):
+    """``np.mod(a, b)`` for b > 0, bit for bit (fmod, then shifted into ``[0, b)``)."""
+    m = np.fmod(a, b)
+    if m != 0.0:
+        if m < 0.0:
+            m += b
+    else:
+        m = 0.0
+    return m
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _block_distance2(tmean, latency, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
+                     scan_start_us, line_period_us, lines, line_centre, line_focal, alpha,
+                     beta):
+    """``BlockModel.distance2`` of one block, the numpy path's arithmetic in its order."""
+    tc = tmean - latency
+    inv = 1.0 / line_period_us
+    ke = 2.0 * math.floor((tc - pe - scan_start_us) * inv * 0.5 + 0.5)
+    ko = 2.0 * math.floor(((tc - po - scan_start_us) * inv - 1.0) * 0.5 + 0.5) + 1.0
+    re = abs(tc - (scan_start_us + ke * line_period_us + pe))
+    ro = abs(tc - (scan_start_us + ko * line_period_us + po))
+    k = ke if re <= ro else ko
+    k = min(max(k, 0.0), lines - 1.0)
+    b = (k - line_centre) / line_focal
+    z = (alpha + beta * b) / (ray_a + ray_b * b)
+    if not (math.isfinite(z) and z > 0.0):
+        z = 1.0
+    z = min(max(z, 0.05), 50.0)
+    return _block_distance2_at_depth(z, rx, ry, cx, cy, cz)
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _block_distance2_at_depth(z, rx, ry, cx, cy, cz):
+    """``BlockModel.distance2_at_depth`` of one block (numpy's summation order)."""
+    px = rx * z - cx
+    py = ry * z - cy
+    pz = 1.0 * z - cz
+    return px * px + py * py + pz * pz
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _law_us(x, law_offset, law_coeffs):
+    """``LatencyPrior.law_us`` at one ``1 / I``."""
+    out = law_offset
+    power = 1.0
+    for c in law_coeffs:
+        power = power * x
+        out = out + c * power
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _unwrap_block(value_mod, fixed_d2, tmean, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
+                  scan_start_us, line_period_us, lines, line_centre, line_focal, alpha,
+                  beta, law_offset, law_coeffs, reflectance_max, tolerance_us, period):
+    """``unwrap_to_floor`` of one block (``fixed_d2`` ≥ 0: the distance is given)."""
+    latency = value_mod
+    for _ in range(2):
+        if fixed_d2 >= 0.0:
+            d2 = fixed_d2
+        else:
+            d2 = _block_distance2(tmean, latency, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
+                                  scan_start_us, line_period_us, lines, line_centre,
+                                  line_focal, alpha, beta)
+        floor = _law_us(d2 / reflectance_max, law_offset, law_coeffs)
+        m = max(math.ceil((floor - tolerance_us - value_mod) / period), 0.0)
+        latency = value_mod + m * period
+    return latency
+
+
+@_jit
+def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, ray_b, ray_x,
+                   ray_y, centre, scan_start_us, line_period_us, lines, line_centre,
+                   line_focal, alpha, beta, law_offset, law_coeffs, reflectance_max,
+                   tolerance_us, min_votes, alias_ratio, neighbour_radius, time_offset_us,
+                   nby, nbx, out_latency, out_ambiguous):
+    """``latency_field.resolve_blocks`` in one pass over the blocks, bit for bit.
+
+    Per block (arrays (blocks,), float64 unless said): ``votes`` int, ``tmean`` the mean
+    time [µs] of its votes, ``fixed_d2`` the squared projector distance [m²] when known
+    (size 0: from ``tmean`` and the trial latency, ``BlockModel.distance2``), the block
+    centre's phases and rays; ``law_coeffs`` the time-map law. Blocks with fewer than
+    ``min_votes`` votes are skipped (NaN, not ambiguous). ``out_latency`` (blocks,) float64
+    [µs] and ``out_ambiguous`` (blocks,) bool are overwritten.
+    """
+    nblocks = hist.shape[0]
+    period = 2.0 * line_period_us
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    has_d2 = fixed_d2.size > 0
+    c1 = np.empty(nblocks)
+    c2 = np.empty(nblocks)
+    tie = np.zeros(nblocks, np.bool_)
+    l2 = np.empty(nblocks)
+    block_peaks_where(hist, votes, min_votes, period, alias_ratio, c1, c2, tie)
+    any_ambiguous = False
+    for b in range(nblocks):
+        out_ambiguous[b] = False
+        if votes[b] < min_votes:
+            out_latency[b] = np.nan
+            continue
+        d2 = fixed_d2[b] if has_d2 else -1.0
+        v1 = _mod_like_numpy(c1[b] + time_offset_us, period)
+        out_latency[b] = _unwrap_block(
+            v1, d2, tmean[b], phase_even[b], phase_odd[b], ray_a[b], ray_b[b], ray_x[b],
+            ray_y[b], cx, cy, cz, scan_start_us, line_period_us, lines, line_centre,
+            line_focal, alpha, beta, law_offset, law_coeffs, reflectance_max, tolerance_us,
+            period)
+        if tie[b]:
+            out_ambiguous[b] = True
+            any_ambiguous = True
+            v2 = _mod_like_numpy(c2[b] + time_offset_us, period)
+            l2[b] = _unwrap_block(
+                v2, d2, tmean[b], phase_even[b], phase_odd[b], ray_a[b], ray_b[b],
+                ray_x[b], ray_y[b], cx, cy, cz, scan_start_us, line_period_us, lines,
+                line_centre, line_focal, alpha, beta, law_offset, law_coeffs,
+                reflectance_max, tolerance_us, period)
+    if not any_ambiguous:
+        return
+    window = np.empty((2 * neighbour_radius + 1) ** 2)
+    choice = np.empty(nblocks)
+    for b in range(nblocks):
+        if not out_ambiguous[b]:
+            continue
+        a = out_latency[b]
+        c = l2[b]
+        floor_choice = np.nan if (a != a or c != c) else min(a, c)
+        choice[b] = floor_choice
+        if neighbour_radius <= 0:
+            continue
+        by = b // nbx
+        bx = b - by * nbx
+        n = 0
+        for y in range(max(by - neighbour_radius, 0), min(by + neighbour_radius + 1, nby)):
+            for x in range(max(bx - neighbour_radius, 0),
+                           min(bx + neighbour_radius + 1, nbx)):
+                j = y * nbx + x
+                value = out_latency[j]
+                if not out_ambiguous[j] and math.isfinite(value):
+                    window[n] = value
+                    n += 1
+        if n == 0:
+            continue
+        sorted_values = np.sort(window[:n])
+        ref = 0.5 * (sorted_values[(n - 1) // 2] + sorted_values[n // 2])
+        best = np.inf
+        pick = np.nan
+        for cand in (a, c, a + period, c + period):
+            dist = abs(cand - ref)
+            if dist != dist:          # np.argmin / np.min: a NaN wins, not decisive
+                best = np.nan
+                break
+            if dist < best:
+                best = dist
+                pick = cand
+        if best < 0.125 * period:
+            choice[b] = pick
+    for b in range(nblocks):
+        if out_ambiguous[b]:
+            out_latency[b] = choice[b]
+
+
+@_jit
+def block_peaks_where(hist, votes, min_votes, period, alias_ratio, out_c1, out_c2, out_tie):
+    """:func:`block_peaks` of the blocks with at least ``min_votes`` votes (NaN elsewhere)."""
+    nblocks, nbins = hist.shape
+    for b in range(nblocks):
+        if votes[b] < min_votes:
+            out_c1[b] = np.nan
+            out_c2[b] = np.nan
+            out_tie[b] = False
+            continue
+        block_peaks(hist[b:b + 1], period, alias_ratio, out_c1[b:b + 1], out_c2[b:b + 1],
+                    out_tie[b:b + 1])
+
+
+@_jit
+def block_inverse_reflectance(tmean, filled, latency, phase_even, phase_odd, ray_a, ray_b,
+                              ray_x, ray_y, centre, scan_start_us, line_period_us, lines,
+                              line_centre, line_focal, alpha, beta, law_offset, law_coeff,
+                              out):
+    """``1/q = (1/I) / d²`` per block for a one-coefficient law (numpy path's arithmetic).
+
+    ``filled`` (blocks,) the block latencies with gaps filled [µs], ``latency`` the
+    unfilled ones (NaN = no votes: ``out`` NaN there); ``out`` (blocks,) float64 [1/m²].
+    """
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    for b in range(tmean.size):
+        if not math.isfinite(latency[b]):
+            out[b] = np.nan
+            continue
+        lat = filled[b]
+        d2 = _block_distance2(tmean[b], lat, phase_even[b], phase_odd[b], ray_a[b],
+                              ray_b[b], ray_x[b], ray_y[b], cx, cy, cz, scan_start_us,
+                              line_period_us, lines, line_centre, line_focal, alpha, beta)
+        inverse_current = max((lat - law_offset) / law_coeff, 0.0) \
+            if lat > law_offset else 0.0
+        out[b] = inverse_current / max(d2, 1e-6)

@@ -194,6 +194,24 @@ class BlockModel:
         self.ray_a = geometry.ray_a[grid_v, grid_u].astype(np.float64)
         self.ray_b = geometry.ray_b[grid_v, grid_u].astype(np.float64)
         self.centre = np.asarray(projector_centre_m, np.float64)
+        # per block, flat and contiguous, for the numba kernels (blocks,) float64
+        self.flat = {
+            'phase_even': np.ascontiguousarray(self.phase[0].ravel()),
+            'phase_odd': np.ascontiguousarray(self.phase[1].ravel()),
+            'ray_a': np.ascontiguousarray(self.ray_a.ravel()),
+            'ray_b': np.ascontiguousarray(self.ray_b.ravel()),
+            'ray_x': np.ascontiguousarray(self.ray[..., 0].ravel()),
+            'ray_y': np.ascontiguousarray(self.ray[..., 1].ravel()),
+        }
+
+    def kernel_arguments(self):
+        """Block arrays and scan constants in the order the numba block kernels take."""
+        g = self.geometry
+        f = self.flat
+        return (f['phase_even'], f['phase_odd'], f['ray_a'], f['ray_b'], f['ray_x'],
+                f['ray_y'], self.centre, float(g.scan_start_us), float(g.line_period_us),
+                int(g.lines), float(g.line_centre), float(g.line_focal),
+                float(g.coef_alpha), float(g.coef_beta))
 
     def distance2(self, block_time_us, latency_us):
         """Squared projector distance [m²] of the point a block's mean time decodes to."""
@@ -310,14 +328,30 @@ def _peaks(hist, period, alias_ratio, backend=None):
 
 
 def resolve_blocks(hist, votes, distance2_of, model, prior, period, min_votes=8,
-                   alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0, backend=None):
+                   alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0, backend=None,
+                   block_time_us=None, distance2_m2=None):
     """Block latencies [µs] (nby, nbx) from vote histograms (NaN = too few votes).
 
     ``distance2_of(latency)`` → squared projector distance of each block's surface for a
     trial latency (the floor rule); ``neighbour_radius`` > 0 lets ambiguous blocks follow
     their unambiguous neighbours (0: floor rule only). Returns ``(latency, ambiguous)``.
+    Instead of ``distance2_of`` (None), ``block_time_us`` (nby, nbx) [µs] gives the mean
+    vote time per block (``model.distance2``), or ``distance2_m2`` (nby, nbx) [m²] a fixed
+    distance; with either the numba backend resolves all blocks in one kernel (the same
+    numbers).
     """
     nby, nbx = model.shape
+    if distance2_of is None:
+        if distance2_m2 is not None:
+            def distance2_of(lat):
+                return distance2_m2
+        else:
+            def distance2_of(lat):
+                return model.distance2(block_time_us, lat)
+        if resolve_backend(backend) == 'numba':
+            return _resolve_blocks_numba(hist, votes, model, prior, min_votes, alias_ratio,
+                                         neighbour_radius, time_offset_us, block_time_us,
+                                         distance2_m2)
     c1, c2, tie = _peaks(hist, period, alias_ratio, backend)
     c1 = np.mod(c1.reshape(nby, nbx) + time_offset_us, period)
     c2 = np.mod(c2.reshape(nby, nbx) + time_offset_us, period)
@@ -340,6 +374,40 @@ def resolve_blocks(hist, votes, distance2_of, model, prior, period, min_votes=8,
             choice = np.where(decisive, pick, floor_choice)
         latency = np.where(ambiguous, choice, latency)
     return latency, ambiguous
+
+
+def _resolve_blocks_numba(hist, votes, model, prior, min_votes, alias_ratio,
+                          neighbour_radius, time_offset_us, block_time_us, distance2_m2):
+    nby, nbx = model.shape
+    latency = np.empty(nby * nbx)
+    ambiguous = np.empty(nby * nbx, np.bool_)
+    fixed = (np.zeros(0) if distance2_m2 is None
+             else np.ascontiguousarray(distance2_m2, np.float64).ravel())
+    tmean = (np.zeros(nby * nbx) if block_time_us is None
+             else np.ascontiguousarray(block_time_us, np.float64).ravel())
+    numba_kernels().resolve_blocks(
+        np.ascontiguousarray(hist, np.float32),
+        np.ascontiguousarray(votes).ravel(), tmean, fixed, *model.kernel_arguments(),
+        float(prior.offset_us), np.asarray(prior.coeffs, np.float64),
+        float(prior.reflectance_max), float(prior.tolerance_us), int(min_votes),
+        float(alias_ratio), int(neighbour_radius), float(time_offset_us), nby, nbx,
+        latency, ambiguous)
+    return latency.reshape(nby, nbx), ambiguous.reshape(nby, nbx)
+
+
+def _block_inverse_reflectance(model, prior, tmean, filled, latency, backend):
+    """``1/q`` per block (nby, nbx) [1/m²]: ``(1/I) / d²``, NaN where ``latency`` is."""
+    if resolve_backend(backend) == 'numba' and len(prior.coeffs) == 1 and prior.coeffs[0]:
+        out = np.empty(filled.size)
+        numba_kernels().block_inverse_reflectance(
+            np.ascontiguousarray(tmean, np.float64).ravel(),
+            np.ascontiguousarray(filled, np.float64).ravel(),
+            np.ascontiguousarray(latency, np.float64).ravel(), *model.kernel_arguments(),
+            float(prior.offset_us), float(prior.coeffs[0]), out)
+        return out.reshape(filled.shape)
+    d2 = model.distance2(tmean, filled)
+    w = prior.inverse_current(filled) / np.maximum(d2, 1e-6)
+    return np.where(np.isfinite(latency), w, np.nan)
 
 
 INVERSE_DEPTH_BIN = 0.05
@@ -415,17 +483,16 @@ def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
     with np.errstate(invalid='ignore', divide='ignore'):
         tmean = np.where(votes > 0, tsum.reshape(nby, nbx) / np.maximum(votes, 1), 0.0)
     latency, ambiguous = resolve_blocks(
-        hist, votes, lambda lat: model.distance2(tmean, lat), model, prior, period,
+        hist, votes, None, model, prior, period,
         min_votes=max(1, min_votes // row_step), alias_ratio=alias_ratio,
-        neighbour_radius=neighbour_radius, time_offset_us=time_offset_us, backend=backend)
+        neighbour_radius=neighbour_radius, time_offset_us=time_offset_us, backend=backend,
+        block_time_us=tmean)
     filled = _fill_missing(latency)
     field = upsample_blocks(filled, geometry.shape, block)
     inverse_reflectance = None
     if per_pixel and prior.has_law:
         # 1/q = (1/I) / d²: linear in the latency excess, so it interpolates like the field
-        d2 = model.distance2(tmean, filled)
-        w = prior.inverse_current(filled) / np.maximum(d2, 1e-6)
-        w = np.where(np.isfinite(latency), w, np.nan)
+        w = _block_inverse_reflectance(model, prior, tmean, filled, latency, backend)
         inverse_reflectance = upsample_blocks(_fill_missing(w), geometry.shape, block)
     return LatencyField(field, latency, ambiguous, votes, block, inverse_reflectance)
 
@@ -468,9 +535,9 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
     z = 1.0 / ((np.maximum(layer_bin, 0) + 0.5) * INVERSE_DEPTH_BIN)
     d2 = model.distance2_at_depth(z.reshape(nby, nbx))
     votes = votes.reshape(nby, nbx)
-    latency, _ = resolve_blocks(hist, votes, lambda lat: d2, model, prior, period,
+    latency, _ = resolve_blocks(hist, votes, None, model, prior, period,
                                 min_votes=min_votes, alias_ratio=0.7, neighbour_radius=2,
-                                backend=backend)
+                                backend=backend, distance2_m2=d2)
     latency = np.where((layer_bin.reshape(nby, nbx) >= 0), latency, np.nan).ravel()
     inv = np.full(nblocks, np.nan)
     if prior.has_law:
