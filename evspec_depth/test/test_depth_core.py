@@ -216,6 +216,20 @@ def test_fused_refine_and_finish_agrees_with_the_numpy_stages(calib, refine):
             assert np.percentile(err, 99) < 0.5 and np.median(err) < 0.06
 
 
+def test_fused_support_filter_equals_the_staged_kernels_at_every_threshold(calib):
+    """The pairwise support count of the fused kernel vs ``support_count`` (1–8 needed)."""
+    fused = DepthEstimator(calib, DepthConfig(backend='numba', refine=False))
+    line = _noisy_ramp_lines(2)
+    line[0, :50] = 100          # borders: a jump along the top row, holes down one side
+    line[:, -1] = -1
+    for min_support in range(1, 9):
+        got = fused.refine_finish(line, min_support)
+        want = fused.finalize(line, None, min_support)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        assert got[2] == want[2] > 0
+
+
 def test_rig_scan_depth_matches_the_ground_truth(calib, estimator, plane_frames):
     frames, gt = plane_frames
     f = frames[1]

@@ -738,6 +738,13 @@ def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, r
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _pair_close(a, b, jump):
+    """1 when both integer lines are decoded (≥ 0) and within ``jump``, else 0 (int32)."""
+    d = a - b
+    return np.int32((a >= 0) & (b >= 0) & (d <= jump) & (d >= -jump))
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _support_at(line, v, u, k, jump):
     """8-neighbours of (v, u) whose integer line is within ``jump`` of ``k``."""
     height, width = line.shape
@@ -781,6 +788,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     inv_focal = 1.0 / line_focal
     lines_max = plane_offset.size - 1
     use_support = min_support > 0
+    pair_right = np.zeros(width + 2, np.int32)
+    pair_down = np.zeros((2, width + 2), np.int32)
+    pair_down_right = np.zeros((2, width + 2), np.int32)
+    pair_down_left = np.zeros((2, width + 2), np.int32)
     window_sum[:] = 0
     nflag = 0
     rejected = 0
@@ -857,24 +868,36 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 flagged[nflag, 0] = v
                 flagged[nflag, 1] = u
                 nflag += 1
-        # 4. support: 8-neighbours within jump (vectorised inside, scalar at the border)
+        # 4. support: 8-neighbours within jump. The relation is symmetric between two
+        # decoded pixels, so each pair is tested once: per row the right, down,
+        # down-right and down-left pairs (index u + 1 = pixel u, the pads stay 0); the
+        # row above's down pairs are this row's up pairs. Only decoded pixels use it.
         if use_support:
-            if v == 0 or v == height - 1:
+            down, down_above = pair_down[v & 1], pair_down[1 - (v & 1)]
+            right_down, right_down_above = pair_down_right[v & 1], pair_down_right[1 - (v & 1)]
+            left_down, left_down_above = pair_down_left[v & 1], pair_down_left[1 - (v & 1)]
+            row = line[v]
+            for u in range(width - 1):
+                pair_right[u + 1] = _pair_close(row[u], row[u + 1], jump)
+            pair_right[width] = 0
+            if v + 1 < height:
+                row_below = line[v + 1]
                 for u in range(width):
-                    support_row[u] = _support_at(line, v, u, line[v, u], jump)
+                    down[u + 1] = _pair_close(row[u], row_below[u], jump)
+                for u in range(width - 1):
+                    right_down[u + 1] = _pair_close(row[u], row_below[u + 1], jump)
+                for u in range(1, width):
+                    left_down[u + 1] = _pair_close(row[u], row_below[u - 1], jump)
+                right_down[width] = 0
+                left_down[1] = 0
             else:
-                support_row[0] = _support_at(line, v, 0, line[v, 0], jump)
-                support_row[width - 1] = _support_at(line, v, width - 1,
-                                                     line[v, width - 1], jump)
-                for u in range(1, width - 1):
-                    k = line[v, u]
-                    c = np.int32(0)
-                    for dv in range(-1, 2):
-                        for du in range(-1, 2):
-                            nb = line[v + dv, u + du]
-                            d = nb - k
-                            c += np.int32((nb >= 0) & (d <= jump) & (d >= -jump))
-                    support_row[u] = c - 1      # the pixel itself counted once
+                down[:] = 0
+                right_down[:] = 0
+                left_down[:] = 0
+            for u in range(width):
+                support_row[u] = (pair_right[u] + pair_right[u + 1] + down_above[u + 1]
+                                  + down[u + 1] + right_down_above[u] + right_down[u + 1]
+                                  + left_down_above[u + 2] + left_down[u + 1])
         # 5. line choice, support filter, triangulation (vectorised when analytic)
         if refine:
             for u in range(width):
