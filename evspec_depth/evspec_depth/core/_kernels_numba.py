@@ -3,7 +3,10 @@
 Each kernel is one pass over events or pixels where the numpy path needs several full-array
 temporaries. ``nogil=True`` so that a node can run a scan on a worker thread while its
 executor keeps spinning. Float modulo is written as ``x − p·floor(x/p)``: numba's ``%`` on
-floats follows Python's sign rules through a slow path (≈ 15 ns per call here).
+floats follows Python's sign rules through a slow path (≈ 15 ns per call here). Floors
+inside vectorised loops are ``np.floor`` (a float): ``math.floor`` returns an int64, and
+AVX2 has no packed double → int64 conversion, so LLVM converted those lanes one by one
+(decode ≈ 20 % slower; the values are the same).
 Importing this module raises ``ImportError`` without numba; the pipeline then uses numpy
 (``core.backend.resolve_backend``).
 """
@@ -125,8 +128,8 @@ def block_hough(tmap, phase_even, phase_odd, scan_start_us, line_period_us, bloc
             a1 = tv - scan_start_us - phase_odd[v, u] - line_period_us
             f0 = a0 * inv_period
             f1 = a1 * inv_period
-            i0 = int((f0 - math.floor(f0)) * nbins)
-            i1 = int((f1 - math.floor(f1)) * nbins)
+            i0 = int((f0 - np.floor(f0)) * nbins)
+            i1 = int((f1 - np.floor(f1)) * nbins)
             if i0 >= nbins:
                 i0 = nbins - 1
             if i1 >= nbins:
@@ -196,8 +199,8 @@ def _nearest_pass(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_
     Uniform line starts (``scan_start + k·T``). Straight-line arithmetic only: LLVM
     vectorises it; a table gather or a loop over parities here costs ~6–15× more.
     """
-    ke = 2.0 * math.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
-    ko = 2.0 * math.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
+    ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
                           + 0.5) + 1.0
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
@@ -322,8 +325,8 @@ def layer_hough(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_u
                 tv = tmap[v, u]
                 f0 = (tv - scan_start_us - phase_even[v, u]) * inv_period
                 f1 = (tv - scan_start_us - phase_odd[v, u] - line_period_us) * inv_period
-                i0 = int((f0 - math.floor(f0)) * nbins)
-                i1 = int((f1 - math.floor(f1)) * nbins)
+                i0 = int((f0 - np.floor(f0)) * nbins)
+                i1 = int((f1 - np.floor(f1)) * nbins)
                 hist[b, min(i0, nbins - 1)] += 1.0
                 hist[b, min(i1, nbins - 1)] += 1.0
                 votes[b] += 1
@@ -633,8 +636,8 @@ def time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _pass_line(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_period):
     """Nearest pass as :func:`_nearest_pass`, branch free: (line as float, residual [µs])."""
-    ke = 2.0 * math.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
-    ko = 2.0 * math.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
+    ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
                           + 0.5) + 1.0
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
@@ -710,7 +713,7 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
             # the envelope's gate from this pass, conservative by GATE_MARGIN_US
             # (uniform line starts: the table differs from start + k·T by ≤ 1e-6 µs)
             en = r + lat - gate_offset
-            odd = k - 2.0 * math.floor(k * 0.5) > 0.5
+            odd = k - 2.0 * np.floor(k * 0.5) > 0.5
             ep = en + period + ((po - pe) if odd else (pe - po))
             out_gate[v, u] = 1 if (ok and k >= 1.0 and en > -GATE_MARGIN_US
                                    and ep * cos_min <= en + GATE_MARGIN_US) else 0
@@ -1153,8 +1156,8 @@ def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b,
     a1 = tv - scan_start_us - po - line_period_us
     f0 = a0 * inv_period
     f1 = a1 * inv_period
-    i0 = int((f0 - math.floor(f0)) * nbins)
-    i1 = int((f1 - math.floor(f1)) * nbins)
+    i0 = int((f0 - np.floor(f0)) * nbins)
+    i1 = int((f1 - np.floor(f1)) * nbins)
     if i0 >= nbins:
         i0 = nbins - 1
     if i1 >= nbins:
@@ -1242,8 +1245,8 @@ def _block_distance2(tmean, latency, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
     """``BlockModel.distance2`` of one block, the numpy path's arithmetic in its order."""
     tc = tmean - latency
     inv = 1.0 / line_period_us
-    ke = 2.0 * math.floor((tc - pe - scan_start_us) * inv * 0.5 + 0.5)
-    ko = 2.0 * math.floor(((tc - po - scan_start_us) * inv - 1.0) * 0.5 + 0.5) + 1.0
+    ke = 2.0 * np.floor((tc - pe - scan_start_us) * inv * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - po - scan_start_us) * inv - 1.0) * 0.5 + 0.5) + 1.0
     re = abs(tc - (scan_start_us + ke * line_period_us + pe))
     ro = abs(tc - (scan_start_us + ko * line_period_us + po))
     k = ke if re <= ro else ko
