@@ -201,7 +201,7 @@ def _nearest_pass(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_
     """
     ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
     ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
-                          + 0.5) + 1.0
+                        + 0.5) + 1.0
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
     if abs(re) <= abs(ro):
@@ -638,7 +638,7 @@ def _pass_line(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_per
     """Nearest pass as :func:`_nearest_pass`, branch free: (line as float, residual [µs])."""
     ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
     ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
-                          + 0.5) + 1.0
+                        + 0.5) + 1.0
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
     even = abs(re) <= abs(ro)
