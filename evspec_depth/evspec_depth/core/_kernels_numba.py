@@ -779,7 +779,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     fit, as there) — rare: isolated off-by-one decodes. Each row is done in short straight
     loops that LLVM vectorises.
 
-    Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int64,
+    Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int32,
     ``off_mask`` (H, W) uint8 (zero on entry and on return), ``flagged`` (H·W, 2) int32,
     ``fit_row`` (W,) float64, ``support_row`` (W,) int32. Outputs
     ``out_line`` / ``out_depth`` (H, W)

@@ -214,7 +214,7 @@ class DepthEstimator:
                 'depth0': np.empty((height, width), np.float32),
                 'row_latency': np.empty(width, np.float64),
                 'run_start': np.empty((height, width), np.int32),
-                'window_sum': np.empty(width, np.int64),
+                'window_sum': np.empty(width, np.int32),
                 'off_mask': np.zeros((height, width), np.uint8),
                 'off_pixels': np.empty((height * width, 2), np.int32),
                 'fit_row': np.empty(width, np.float64),
