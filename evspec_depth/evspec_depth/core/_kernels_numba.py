@@ -152,44 +152,53 @@ def block_peaks(hist, period, alias_ratio, out_c1, out_c2, out_tie):
     hs = np.empty(nbins)
     pad = np.empty(nbins + 4)
     for b in range(nblocks):
-        for i in range(nbins):
-            pad[i + 2] = hist[b, i]
-        pad[0] = hist[b, nbins - 2]
-        pad[1] = hist[b, nbins - 1]
-        pad[nbins + 2] = hist[b, 0]
-        pad[nbins + 3] = hist[b, 1]
-        for i in range(nbins):
-            hs[i] = (pad[i + 2] + 0.6 * (pad[i + 1] + pad[i + 3])
-                     + 0.25 * (pad[i] + pad[i + 4]))
-        peak = 0
-        for i in range(1, nbins):
-            if hs[i] > hs[peak]:
-                peak = i
-        half = nbins // 2
-        best = peak + half - 2
-        best = best - nbins if best >= nbins else best
-        for d in range(-1, 3):
-            j = peak + half + d
-            j = j - nbins if j >= nbins else j
-            if hs[j] > hs[best]:
-                best = j
-        for which in range(2):
-            p = peak if which == 0 else best
-            y0 = hs[p - 1 if p > 0 else nbins - 1]
-            y1 = hs[p]
-            y2 = hs[p + 1 if p < nbins - 1 else 0]
-            den = y0 - 2.0 * y1 + y2
-            delta = 0.5 * (y0 - y2) / den if den < 0.0 else 0.0
-            if delta > 0.5:
-                delta = 0.5
-            elif delta < -0.5:
-                delta = -0.5
-            value = (p + delta + 0.5) / nbins * period
-            if which == 0:
-                out_c1[b] = value
-            else:
-                out_c2[b] = value
-        out_tie[b] = hs[best] > alias_ratio * hs[peak]
+        out_c1[b], out_c2[b], out_tie[b] = _block_peak(hist, b, period, alias_ratio, hs, pad)
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _block_peak(hist, b, period, alias_ratio, hs, pad):
+    """:func:`block_peaks` of block ``b`` (scratch ``hs`` (bins,), ``pad`` (bins + 4,))."""
+    nbins = hist.shape[1]
+    for i in range(nbins):
+        pad[i + 2] = hist[b, i]
+    pad[0] = hist[b, nbins - 2]
+    pad[1] = hist[b, nbins - 1]
+    pad[nbins + 2] = hist[b, 0]
+    pad[nbins + 3] = hist[b, 1]
+    for i in range(nbins):
+        hs[i] = (pad[i + 2] + 0.6 * (pad[i + 1] + pad[i + 3])
+                 + 0.25 * (pad[i] + pad[i + 4]))
+    peak = 0
+    for i in range(1, nbins):
+        if hs[i] > hs[peak]:
+            peak = i
+    half = nbins // 2
+    best = peak + half - 2
+    best = best - nbins if best >= nbins else best
+    for d in range(-1, 3):
+        j = peak + half + d
+        j = j - nbins if j >= nbins else j
+        if hs[j] > hs[best]:
+            best = j
+    c1 = 0.0
+    c2 = 0.0
+    for which in range(2):
+        p = peak if which == 0 else best
+        y0 = hs[p - 1 if p > 0 else nbins - 1]
+        y1 = hs[p]
+        y2 = hs[p + 1 if p < nbins - 1 else 0]
+        den = y0 - 2.0 * y1 + y2
+        delta = 0.5 * (y0 - y2) / den if den < 0.0 else 0.0
+        if delta > 0.5:
+            delta = 0.5
+        elif delta < -0.5:
+            delta = -0.5
+        value = (p + delta + 0.5) / nbins * period
+        if which == 0:
+            c1 = value
+        else:
+            c2 = value
+    return c1, c2, hs[best] > alias_ratio * hs[peak]
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
@@ -1321,13 +1330,15 @@ def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, r
     c2 = np.empty(nblocks)
     tie = np.zeros(nblocks, np.bool_)
     l2 = np.empty(nblocks)
-    block_peaks_where(hist, votes, min_votes, period, alias_ratio, c1, c2, tie)
+    hs = np.empty(hist.shape[1])
+    pad = np.empty(hist.shape[1] + 4)
     any_ambiguous = False
     for b in range(nblocks):
         out_ambiguous[b] = False
         if votes[b] < min_votes:
             out_latency[b] = np.nan
             continue
+        c1[b], c2[b], tie[b] = _block_peak(hist, b, period, alias_ratio, hs, pad)
         d2 = fixed_d2[b] if has_d2 else -1.0
         v1 = _mod_like_numpy(c1[b] + time_offset_us, period)
         out_latency[b] = _unwrap_block(
@@ -1387,20 +1398,6 @@ def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, r
     for b in range(nblocks):
         if out_ambiguous[b]:
             out_latency[b] = choice[b]
-
-
-@_jit
-def block_peaks_where(hist, votes, min_votes, period, alias_ratio, out_c1, out_c2, out_tie):
-    """:func:`block_peaks` of the blocks with at least ``min_votes`` votes (NaN elsewhere)."""
-    nblocks, nbins = hist.shape
-    for b in range(nblocks):
-        if votes[b] < min_votes:
-            out_c1[b] = np.nan
-            out_c2[b] = np.nan
-            out_tie[b] = False
-            continue
-        block_peaks(hist[b:b + 1], period, alias_ratio, out_c1[b:b + 1], out_c2[b:b + 1],
-                    out_tie[b:b + 1])
 
 
 @_jit
