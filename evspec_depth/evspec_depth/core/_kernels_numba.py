@@ -1006,11 +1006,45 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
     return line_centre + line_focal * (alpha - z * ray_a) / (z * ray_b - beta)
 
 
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _kth_smallest(values, n, k):
+    """The ``k``-th smallest (0-based) of ``values[:n]`` (finite), reordering them in place.
+
+    Quickselect (Hoare partition, middle pivot): the value ``np.sort(values[:n])[k]``
+    without sorting or allocating.
+    """
+    lo = 0
+    hi = n - 1
+    while lo < hi:
+        pivot = values[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while values[j] > pivot:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return values[k]
+
+
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, monotone, gate, out):
-    """One lower-envelope pass (``core.surface_envelope``); ``out`` = new lines.
+                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves):
+    """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
+
+    ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
+    row-major order (Jacobi: every test reads the lines before this pass).
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1025,7 +1059,6 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     buf = np.empty(size * size)
     changed = 0
     gated = gate.size > 0
-    out[:, :] = line
     for v in range(height):
         for u in range(width):
             if gated and gate[v, u] == 0:
@@ -1089,16 +1122,35 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                         n += 1
             if n < min_count:
                 continue
-            vals = np.sort(buf[:n])
-            ref = vals[int(math.floor(quantile * (n - 1)))]
+            ref = _kth_smallest(buf, n, int(math.floor(quantile * (n - 1))))
             if li - ref > threshold:
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
                 pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
                 excess_new = t - (line_start[new] + pn) - law_offset
                 if excess_now > 0 and excess_new * cos_min <= excess_now:
-                    out[v, u] = new
+                    moves[changed, 0] = v
+                    moves[changed, 1] = u
+                    moves[changed, 2] = new
                     changed += 1
     return changed
+
+
+@_jit
+def envelope_region(moves, count, radius, gate, out):
+    """Mark (1) the pixels within ``radius`` (Chebyshev) of the first ``count`` moves.
+
+    ``moves`` (≥ count, 3) int32 ``(v, u, line)`` of :func:`envelope_lines`; ``gate``
+    (H, W) uint8 (size 0: none): only pixels with a nonzero flag are marked; ``out``
+    (H, W) uint8, zero on entry: the next envelope pass's gate.
+    """
+    height, width = out.shape
+    gated = gate.size > 0
+    for i in range(count):
+        v = moves[i, 0]
+        u = moves[i, 1]
+        for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+            for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                out[y, x] = gate[y, x] if gated else 1
 
 
 @_jit

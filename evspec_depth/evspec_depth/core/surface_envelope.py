@@ -26,6 +26,9 @@ six — a wire crossing another wire at a similar depth is not pulled onto it.
 
 Cost: the window is visited only for *suspect* pixels — some 8-neighbour on the same
 surface says a line more than ``threshold`` below; smooth surfaces decoded right have none.
+After the first pass (numba path) only pixels within ``radius`` of a pixel that moved are
+visited: every other pixel reads exactly what it read before, so its answer (stay) is
+the same.
 """
 
 import numpy as np
@@ -156,27 +159,38 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     use_numba = resolve_backend(backend) == 'numba'
     if use_numba and monotone is None:
         monotone = line_depth_monotonicity(g)
-    for _ in range(int(iterations)):
+    moves = np.empty((line.size, 3), np.int32) if use_numba else None   # pages on demand
+    pass_gate = gate if gate is not None else _NO_GATE
+    for iteration in range(int(iterations)):
         if use_numba:
-            new = np.empty_like(line)
             changed = int(numba_kernels().envelope_lines(
                 line, depth, tmap, int(radius), float(quantile), float(threshold),
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                int(monotone), gate if gate is not None else _NO_GATE, new))
+                int(monotone), pass_gate, moves))
+            if not changed:
+                break
+            v, u, new_line = moves[:changed].T
         else:
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
                                                 float(quantile), float(threshold),
                                                 float(rel_tol), int(min_count),
                                                 float(law_offset_us), float(cos_min))
-        if not changed:
-            break
-        moved = new != line
-        v, u = np.nonzero(moved)
-        line[v, u] = new[v, u]
-        depth[v, u] = _line_depth_numpy(new[v, u], g, (v, u))
+            if not changed:
+                break
+            v, u = np.nonzero(new != line)
+            new_line = new[v, u]
+        line[v, u] = new_line
+        depth[v, u] = _line_depth_numpy(new_line, g, (v, u))
         if gate is not None:
             gate[v, u] = 1          # re-examined exactly in the next pass
         total += changed
+        if use_numba and iteration + 1 < int(iterations):
+            # the next pass visits only what a move can change: the pixels within radius
+            # of one (and, with the decode's flags, not surely refused)
+            pass_gate = np.zeros(line.shape, np.uint8)
+            numba_kernels().envelope_region(moves, changed, max(int(radius), 1),
+                                            gate if gate is not None else _NO_GATE,
+                                            pass_gate)
     return total
