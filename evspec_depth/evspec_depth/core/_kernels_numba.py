@@ -1008,7 +1008,7 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _kth_smallest(values, n, k):
-    """The ``k``-th smallest (0-based) of ``values[:n]`` (finite), reordering them in place.
+    """Return the ``k``-th smallest (0-based) of ``values[:n]`` (finite), reordered in place.
 
     Quickselect (Hoare partition, middle pivot): the value ``np.sort(values[:n])[k]``
     without sorting or allocating.
