@@ -84,6 +84,29 @@ def test_envelope_numpy_and_numba_agree(estimator):
                                    equal_nan=True)
 
 
+def test_later_envelope_passes_near_moves_only_equal_full_passes(estimator):
+    """Passes after the first visit only pixels near a move: the same as full passes."""
+    g = estimator.geometry
+    rng = np.random.default_rng(7)
+    line, depth, tmap, true, flank = _patch(g, 0.9, 28.0, 5, flank=slice(312, 327))
+    noisy = (true >= 0) & (rng.random(true.shape) < 0.05)
+    line[noisy] += rng.integers(1, 4, np.count_nonzero(noisy)).astype(np.int32)
+    v, u = np.nonzero(true >= 0)
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    counts = {}
+    for iterations in (1, 4):
+        out = {}
+        for backend in BACKENDS:
+            lc, dc = line.copy(), depth.copy()
+            n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend,
+                                     iterations=iterations)
+            out[backend] = (n, lc)
+        assert out['numpy'][0] == out['numba'][0]
+        np.testing.assert_array_equal(out['numpy'][1], out['numba'][1])
+        counts[iterations] = out['numpy'][0]
+    assert counts[4] > counts[1] > 0          # later passes move pixels too
+
+
 @pytest.mark.parametrize('backend', BACKENDS)
 def test_layer_of_a_block_is_the_nearer_surface(backend):
     hist = np.zeros((2, lf.INVERSE_DEPTH_BINS), np.int32)
