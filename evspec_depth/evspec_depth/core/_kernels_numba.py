@@ -953,49 +953,64 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         rejected += row_rejected
         valid += row_valid
     # refit, without the off pixels, every pixel whose window holds one (the column
-    # code's second fit; windows without an off pixel keep their first fit)
+    # code's second fit; windows without an off pixel keep their first fit). A pixel's
+    # refit depends only on its run and the off flags, so each is queued once.
+    queued = np.zeros((height if nflag else 0, width), np.uint8)
+    queue = np.empty((nflag * (2 * half + 1), 2), np.int32)
+    nqueue = 0
     for i in range(nflag):
         v0 = flagged[i, 0]
         u = flagged[i, 1]
         s = run_start[v0, u]
         e = v0
-        while e + 1 < min(v0 + 2 * half + 1, height) and run_start[e + 1, u] == s:
+        while e + 1 < min(v0 + half + 1, height) and run_start[e + 1, u] == s:
             e += 1
-        for v in range(max(v0 - half, s), min(v0 + half, e) + 1):
-            lo = max(v - half, s)
-            hi = min(v + half, e)
-            c = 0.0
-            sv = 0.0
-            skk = 0.0
+        for v in range(max(v0 - half, s), e + 1):
+            if queued[v, u] == 0:
+                queued[v, u] = 1
+                queue[nqueue, 0] = v
+                queue[nqueue, 1] = u
+                nqueue += 1
+    for i in range(nqueue):
+        v = queue[i, 0]
+        u = queue[i, 1]
+        s = run_start[v, u]
+        lo = max(v - half, s)
+        hi = v
+        while hi + 1 < min(v + half + 1, height) and run_start[hi + 1, u] == s:
+            hi += 1
+        c = 0.0
+        sv = 0.0
+        skk = 0.0
+        for j in range(lo, hi + 1):
+            w = 1.0 - off_mask[j, u]
+            c += w
+            sv += w * (j - s)
+            skk += w * line[j, u]
+        k = line[v, u]
+        f = np.nan
+        if c >= 2.5:
+            mk = skk / c
+            mv = sv / c
+            cvv = 0.0
+            cvk = 0.0
             for j in range(lo, hi + 1):
                 w = 1.0 - off_mask[j, u]
-                c += w
-                sv += w * (j - s)
-                skk += w * line[j, u]
-            k = line[v, u]
-            f = np.nan
-            if c >= 2.5:
-                mk = skk / c
-                mv = sv / c
-                cvv = 0.0
-                cvk = 0.0
-                for j in range(lo, hi + 1):
-                    w = 1.0 - off_mask[j, u]
-                    dj = (j - s) - mv
-                    cvv += w * dj * dj
-                    cvk += w * dj * (line[j, u] - mk)
-                slope = cvk / cvv if cvv > 1e-6 else 0.0
-                f = mk + slope * ((v - s) - mv)
-            ln = np.float64(np.float32(f)) if f == f else np.float64(k)
-            was = out_depth[v, u] == out_depth[v, u]
-            keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
-            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
-                                  ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                                  steps, lines_max)
-            keep = keep and z >= min_depth and z <= max_depth
-            out_line[v, u] = ln if keep else np.nan
-            out_depth[v, u] = z if keep else np.nan
-            valid += (1 if keep else 0) - (1 if was else 0)
+                dj = (j - s) - mv
+                cvv += w * dj * dj
+                cvk += w * dj * (line[j, u] - mk)
+            slope = cvk / cvv if cvv > 1e-6 else 0.0
+            f = mk + slope * ((v - s) - mv)
+        ln = np.float64(np.float32(f)) if f == f else np.float64(k)
+        was = out_depth[v, u] == out_depth[v, u]
+        keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
+        z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
+                              ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
+                              steps, lines_max)
+        keep = keep and z >= min_depth and z <= max_depth
+        out_line[v, u] = ln if keep else np.nan
+        out_depth[v, u] = z if keep else np.nan
+        valid += (1 if keep else 0) - (1 if was else 0)
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
     return rejected, valid, nflag
