@@ -1125,9 +1125,28 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                         suspect = True
             if not suspect:
                 continue
+            # the window's candidates: with a monotone law the line at z_j orders like
+            # z_j (distinct float32 depths are ≥ 6e-8 apart, their lines ≥ 1e-6 lines,
+            # the rounding ≈ 1e-13), so the quantile's depth is selected and one line
+            # computed; else every candidate line
             n = 0
+            maybe_below = 0     # candidates that may lie more than threshold below li
             for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-                for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                x0 = max(u - radius, 0)
+                x1 = min(u + radius + 1, width)
+                if monotone != 0:
+                    # branch free (wall and twig pixels mix here): store, count if kept;
+                    # no pole at z > 0, so a finite depth has a finite line
+                    for x in range(x0, x1):
+                        zj = np.float64(depth[y, x])
+                        keep = ((line[y, x] >= 0) & (zj > 0) & (zj < np.inf)
+                                & ~(abs(zi / zj - 1.0) >= rel_tol))
+                        buf[n] = zj
+                        n += np.int64(keep)
+                        maybe_below += np.int64(keep & (zj >= z_lo if monotone < 0
+                                                        else zj <= z_hi))
+                    continue
+                for x in range(x0, x1):
                     zj = np.float64(depth[y, x])
                     if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
                         continue
@@ -1137,7 +1156,17 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                         n += 1
             if n < min_count:
                 continue
-            ref = _kth_smallest(buf, n, int(math.floor(quantile * (n - 1))))
+            rank = int(math.floor(quantile * (n - 1)))
+            if monotone != 0 and use_thr and maybe_below <= rank:
+                continue    # the reference (rank-th lowest line) is surely not that low
+            if monotone < 0:        # the lowest lines at the largest depths
+                ref = _line_at_depth(_kth_smallest(buf, n, n - 1 - rank), a, b, line_centre,
+                                     line_focal, alpha, beta)
+            elif monotone > 0:
+                ref = _line_at_depth(_kth_smallest(buf, n, rank), a, b, line_centre,
+                                     line_focal, alpha, beta)
+            else:
+                ref = _kth_smallest(buf, n, rank)
             if li - ref > threshold:
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
                 pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
