@@ -372,3 +372,22 @@ def test_reset_forgets_state_and_counters(backend):
     decoder.reset()
     events, _ = decoder.decode(stream(X(4, 1)))
     assert events.size == 0 and decoder.stats.dropped_words == 1
+
+
+def test_output_bounds_count_every_event_and_trigger_word():
+    """The branch-free bounds kernel: one event per ADDR_X, one per vector bit, per trigger."""
+    kernels = numba_kernels()
+    if kernels is None:
+        pytest.skip('numba is not installed')
+    every_word = np.arange(65536, dtype=np.uint16)
+    word_type = every_word.astype(np.int64) >> 12
+    bits = np.array([bin(int(w) & (0xFFF if t == 0x4 else 0xFF)).count('1')
+                     for w, t in zip(every_word, word_type)])
+    events = np.count_nonzero(word_type == 0x2) + int(bits[(word_type == 0x4)
+                                                           | (word_type == 0x5)].sum())
+    assert tuple(kernels.evt3_output_bounds(every_word)) == (
+        events, np.count_nonzero(word_type == 0xA))
+    assert tuple(kernels.evt3_output_bounds(every_word[:0])) == (0, 0)
+    vectors = np.array([word(0x4, 0xFFF), word(0x5, 0xFFF), word(0x2, 5), word(0xA, 1)],
+                       np.uint16)
+    assert tuple(kernels.evt3_output_bounds(vectors)) == (12 + 8 + 1, 1)

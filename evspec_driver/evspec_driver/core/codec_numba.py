@@ -30,21 +30,26 @@ _ROW_NON_CD = 2
 
 @numba.njit(cache=True, nogil=True)
 def evt3_output_bounds(words):
-    """Upper bounds (events, triggers) of what ``evt3_decode`` can write for ``words``."""
+    """Upper bounds (events, triggers) of what ``evt3_decode`` can write for ``words``.
+
+    One ADDR_X event per type-0x2 word, one per set bit of a VECT_12 (12 bits) / VECT_8
+    (8 bits) mask, one trigger per EXT_TRIGGER word. Branch free (word types interleave
+    unpredictably): a SWAR popcount and comparisons summed as integers, so LLVM
+    vectorises the loop.
+    """
     events = 0
     triggers = 0
     for i in range(words.size):
-        word = np.int64(words[i])
+        word = np.int32(words[i])
         word_type = word >> 12
-        if word_type == 0x2:
-            events += 1
-        elif word_type == 0x4 or word_type == 0x5:
-            mask = word & (0xFFF if word_type == 0x4 else 0xFF)
-            while mask:
-                mask &= mask - 1
-                events += 1
-        elif word_type == 0xA:
-            triggers += 1
+        mask = word & (0xFFF if word_type == 0x4 else 0xFF)
+        c = mask - ((mask >> 1) & 0x555)
+        c = (c & 0x333) + ((c >> 2) & 0x333)
+        c = (c + (c >> 4)) & 0x0F0F
+        c = (c + (c >> 8)) & 0x1F
+        vector = np.int32((word_type == 0x4) | (word_type == 0x5))
+        events += np.int32(word_type == 0x2) + vector * c
+        triggers += np.int32(word_type == 0xA)
     return events, triggers
 
 
