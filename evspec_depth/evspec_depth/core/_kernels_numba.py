@@ -1224,6 +1224,9 @@ def second_layer(hist, min_votes, nearer, out):
             smooth[i] = s
             if s > smooth[dom]:
                 dom = i
+        if total - smooth[dom] < min_votes:
+            out[b] = -1          # every bin sum clear of dom ± 1 is at most what is left
+            continue
         second = 0
         best = -np.inf
         for i in range(n):

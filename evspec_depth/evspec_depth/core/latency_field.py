@@ -418,11 +418,12 @@ LAYER_STEP = 2
 
 def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
     """Per-block histogram (blocks, bins) of inverse depth on every ``step``-th pixel."""
-    hist = np.zeros((nby * nbx, INVERSE_DEPTH_BINS), np.int32)
     if resolve_backend(backend) == 'numba':
+        hist = np.empty((nby * nbx, INVERSE_DEPTH_BINS), np.int32)    # zeroed by the kernel
         numba_kernels().depth_histogram(depth, block, nbx, step, INVERSE_DEPTH_BIN,
                                         INVERSE_DEPTH_BINS, hist)
         return hist
+    hist = np.zeros((nby * nbx, INVERSE_DEPTH_BINS), np.int32)
     sub = np.zeros(depth.shape, bool)
     sub[::step, ::step] = True
     v, u = np.nonzero(sub & np.isfinite(depth) & (depth > 0))
