@@ -103,6 +103,41 @@ def test_latency_field_recovers_a_constant_latency(calib, estimator, latency):
     assert np.all(np.abs(fld.block_us[fld.ambiguous] - latency) < 2.0)   # ... resolved
 
 
+def test_block_resolution_numba_equals_numpy_bit_for_bit(calib, estimator, plane_frames):
+    """The one-kernel block resolution (peaks, floor rule, neighbours) vs the numpy path."""
+    frames, _ = plane_frames
+    g = estimator.geometry
+    model = estimator.block_model
+    nby, nbx = model.shape
+    period = 2.0 * g.line_period_us
+    rng = np.random.default_rng(5)
+    f = frames[1]
+    base = estimator.time_map(f.events, int(f.triggers['t'][0])).time_us
+    ambiguous_seen = 0
+    for trial in range(6):
+        tmap = base + np.float32(rng.uniform(0.0, 40.0))
+        tmap[rng.random(tmap.shape) < 0.3 * (trial % 3)] = np.nan    # sparse / empty blocks
+        hist, tsum, tcount = lf.block_hough(tmap, g, 16, row_step=4)
+        if trial == 5:
+            hist = rng.integers(0, 6, hist.shape).astype(np.float32)  # many ties
+        votes = tcount.reshape(nby, nbx)
+        tmean = np.where(votes > 0, tsum.reshape(nby, nbx) / np.maximum(votes, 1), 0.0)
+        d2 = rng.uniform(0.1, 4.0, (nby, nbx))
+        for radius, offset in ((3, 0.0), (2, -5.0), (0, 3.7)):
+            for kwargs in ({'block_time_us': tmean}, {'distance2_m2': d2}):
+                got = [lf.resolve_blocks(hist, votes, None, model, estimator.prior, period, 2,
+                                         0.7, radius, offset, backend, **kwargs)
+                       for backend in BACKENDS]
+                np.testing.assert_array_equal(got[0][0], got[1][0])
+                np.testing.assert_array_equal(got[0][1], got[1][1])
+                ambiguous_seen += int(got[0][1].sum())
+        fields = [DepthEstimator(calib, DepthConfig(backend=b)).latency_field(tmap)
+                  for b in BACKENDS]
+        for name in ('pixel_us', 'block_us', 'ambiguous', 'inverse_reflectance'):
+            np.testing.assert_array_equal(getattr(fields[0], name), getattr(fields[1], name))
+    assert ambiguous_seen > 100
+
+
 def test_latency_floor_picks_the_multiple_of_two_line_periods(calib):
     prior = lf.LatencyPrior(5.0, (2.0,), reflectance_max=1.0, tolerance_us=4.0)
     assert prior.floor_us(np.array(1.0)) == pytest.approx(7.0)
@@ -179,6 +214,20 @@ def test_fused_refine_and_finish_agrees_with_the_numpy_stages(calib, refine):
             true = 40.0 + 1.13 * np.arange(480)[:, None] + np.linspace(0, 0.7, 640)
             err = np.abs(got_line - true)[5:-5][have[5:-5] & (line[5:-5] >= 0)]
             assert np.percentile(err, 99) < 0.5 and np.median(err) < 0.06
+
+
+def test_fused_support_filter_equals_the_staged_kernels_at_every_threshold(calib):
+    """The pairwise support count of the fused kernel vs ``support_count`` (1–8 needed)."""
+    fused = DepthEstimator(calib, DepthConfig(backend='numba', refine=False))
+    line = _noisy_ramp_lines(2)
+    line[0, :50] = 100          # borders: a jump along the top row, holes down one side
+    line[:, -1] = -1
+    for min_support in range(1, 9):
+        got = fused.refine_finish(line, min_support)
+        want = fused.finalize(line, None, min_support)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        assert got[2] == want[2] > 0
 
 
 def test_rig_scan_depth_matches_the_ground_truth(calib, estimator, plane_frames):

@@ -3,7 +3,10 @@
 Each kernel is one pass over events or pixels where the numpy path needs several full-array
 temporaries. ``nogil=True`` so that a node can run a scan on a worker thread while its
 executor keeps spinning. Float modulo is written as ``x − p·floor(x/p)``: numba's ``%`` on
-floats follows Python's sign rules through a slow path (≈ 15 ns per call here).
+floats follows Python's sign rules through a slow path (≈ 15 ns per call here). Floors
+inside vectorised loops are ``np.floor`` (a float): ``math.floor`` returns an int64, and
+AVX2 has no packed double → int64 conversion, so LLVM converted those lanes one by one
+(decode ≈ 20 % slower; the values are the same).
 Importing this module raises ``ImportError`` without numba; the pipeline then uses numpy
 (``core.backend.resolve_backend``).
 """
@@ -125,8 +128,8 @@ def block_hough(tmap, phase_even, phase_odd, scan_start_us, line_period_us, bloc
             a1 = tv - scan_start_us - phase_odd[v, u] - line_period_us
             f0 = a0 * inv_period
             f1 = a1 * inv_period
-            i0 = int((f0 - math.floor(f0)) * nbins)
-            i1 = int((f1 - math.floor(f1)) * nbins)
+            i0 = int((f0 - np.floor(f0)) * nbins)
+            i1 = int((f1 - np.floor(f1)) * nbins)
             if i0 >= nbins:
                 i0 = nbins - 1
             if i1 >= nbins:
@@ -149,44 +152,53 @@ def block_peaks(hist, period, alias_ratio, out_c1, out_c2, out_tie):
     hs = np.empty(nbins)
     pad = np.empty(nbins + 4)
     for b in range(nblocks):
-        for i in range(nbins):
-            pad[i + 2] = hist[b, i]
-        pad[0] = hist[b, nbins - 2]
-        pad[1] = hist[b, nbins - 1]
-        pad[nbins + 2] = hist[b, 0]
-        pad[nbins + 3] = hist[b, 1]
-        for i in range(nbins):
-            hs[i] = (pad[i + 2] + 0.6 * (pad[i + 1] + pad[i + 3])
-                     + 0.25 * (pad[i] + pad[i + 4]))
-        peak = 0
-        for i in range(1, nbins):
-            if hs[i] > hs[peak]:
-                peak = i
-        half = nbins // 2
-        best = peak + half - 2
-        best = best - nbins if best >= nbins else best
-        for d in range(-1, 3):
-            j = peak + half + d
-            j = j - nbins if j >= nbins else j
-            if hs[j] > hs[best]:
-                best = j
-        for which in range(2):
-            p = peak if which == 0 else best
-            y0 = hs[p - 1 if p > 0 else nbins - 1]
-            y1 = hs[p]
-            y2 = hs[p + 1 if p < nbins - 1 else 0]
-            den = y0 - 2.0 * y1 + y2
-            delta = 0.5 * (y0 - y2) / den if den < 0.0 else 0.0
-            if delta > 0.5:
-                delta = 0.5
-            elif delta < -0.5:
-                delta = -0.5
-            value = (p + delta + 0.5) / nbins * period
-            if which == 0:
-                out_c1[b] = value
-            else:
-                out_c2[b] = value
-        out_tie[b] = hs[best] > alias_ratio * hs[peak]
+        out_c1[b], out_c2[b], out_tie[b] = _block_peak(hist, b, period, alias_ratio, hs, pad)
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _block_peak(hist, b, period, alias_ratio, hs, pad):
+    """:func:`block_peaks` of block ``b`` (scratch ``hs`` (bins,), ``pad`` (bins + 4,))."""
+    nbins = hist.shape[1]
+    for i in range(nbins):
+        pad[i + 2] = hist[b, i]
+    pad[0] = hist[b, nbins - 2]
+    pad[1] = hist[b, nbins - 1]
+    pad[nbins + 2] = hist[b, 0]
+    pad[nbins + 3] = hist[b, 1]
+    for i in range(nbins):
+        hs[i] = (pad[i + 2] + 0.6 * (pad[i + 1] + pad[i + 3])
+                 + 0.25 * (pad[i] + pad[i + 4]))
+    peak = 0
+    for i in range(1, nbins):
+        if hs[i] > hs[peak]:
+            peak = i
+    half = nbins // 2
+    best = peak + half - 2
+    best = best - nbins if best >= nbins else best
+    for d in range(-1, 3):
+        j = peak + half + d
+        j = j - nbins if j >= nbins else j
+        if hs[j] > hs[best]:
+            best = j
+    c1 = 0.0
+    c2 = 0.0
+    for which in range(2):
+        p = peak if which == 0 else best
+        y0 = hs[p - 1 if p > 0 else nbins - 1]
+        y1 = hs[p]
+        y2 = hs[p + 1 if p < nbins - 1 else 0]
+        den = y0 - 2.0 * y1 + y2
+        delta = 0.5 * (y0 - y2) / den if den < 0.0 else 0.0
+        if delta > 0.5:
+            delta = 0.5
+        elif delta < -0.5:
+            delta = -0.5
+        value = (p + delta + 0.5) / nbins * period
+        if which == 0:
+            c1 = value
+        else:
+            c2 = value
+    return c1, c2, hs[best] > alias_ratio * hs[peak]
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
@@ -196,9 +208,9 @@ def _nearest_pass(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_
     Uniform line starts (``scan_start + k·T``). Straight-line arithmetic only: LLVM
     vectorises it; a table gather or a loop over parities here costs ~6–15× more.
     """
-    ke = 2.0 * math.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
-    ko = 2.0 * math.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
-                          + 0.5) + 1.0
+    ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
+                        + 0.5) + 1.0
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
     if abs(re) <= abs(ro):
@@ -322,8 +334,8 @@ def layer_hough(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_u
                 tv = tmap[v, u]
                 f0 = (tv - scan_start_us - phase_even[v, u]) * inv_period
                 f1 = (tv - scan_start_us - phase_odd[v, u] - line_period_us) * inv_period
-                i0 = int((f0 - math.floor(f0)) * nbins)
-                i1 = int((f1 - math.floor(f1)) * nbins)
+                i0 = int((f0 - np.floor(f0)) * nbins)
+                i1 = int((f1 - np.floor(f1)) * nbins)
                 hist[b, min(i0, nbins - 1)] += 1.0
                 hist[b, min(i1, nbins - 1)] += 1.0
                 votes[b] += 1
@@ -633,9 +645,9 @@ def time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _pass_line(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_period):
     """Nearest pass as :func:`_nearest_pass`, branch free: (line as float, residual [µs])."""
-    ke = 2.0 * math.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
-    ko = 2.0 * math.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
-                          + 0.5) + 1.0
+    ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
+                        + 0.5) + 1.0
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
     even = abs(re) <= abs(ro)
@@ -710,7 +722,7 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
             # the envelope's gate from this pass, conservative by GATE_MARGIN_US
             # (uniform line starts: the table differs from start + k·T by ≤ 1e-6 µs)
             en = r + lat - gate_offset
-            odd = k - 2.0 * math.floor(k * 0.5) > 0.5
+            odd = k - 2.0 * np.floor(k * 0.5) > 0.5
             ep = en + period + ((po - pe) if odd else (pe - po))
             out_gate[v, u] = 1 if (ok and k >= 1.0 and en > -GATE_MARGIN_US
                                    and ep * cos_min <= en + GATE_MARGIN_US) else 0
@@ -735,6 +747,13 @@ def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, r
     nz = plane_normal[i0, 2] * (1 - w) + plane_normal[i0 + 1, 2] * w
     d = plane_offset[i0] * (1 - w) + plane_offset[i0 + 1] * w
     return d / (nx * ray_x[v, u] + ny * ray_y[v, u] + nz)
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _pair_close(a, b, jump):
+    """1 when both integer lines are decoded (≥ 0) and within ``jump``, else 0 (int32)."""
+    d = a - b
+    return np.int32((a >= 0) & (b >= 0) & (d <= jump) & (d >= -jump))
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
@@ -769,7 +788,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     fit, as there) — rare: isolated off-by-one decodes. Each row is done in short straight
     loops that LLVM vectorises.
 
-    Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int64,
+    Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int32,
     ``off_mask`` (H, W) uint8 (zero on entry and on return), ``flagged`` (H·W, 2) int32,
     ``fit_row`` (W,) float64, ``support_row`` (W,) int32. Outputs
     ``out_line`` / ``out_depth`` (H, W)
@@ -781,6 +800,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     inv_focal = 1.0 / line_focal
     lines_max = plane_offset.size - 1
     use_support = min_support > 0
+    pair_right = np.zeros(width + 2, np.int32)
+    pair_down = np.zeros((2, width + 2), np.int32)
+    pair_down_right = np.zeros((2, width + 2), np.int32)
+    pair_down_left = np.zeros((2, width + 2), np.int32)
     window_sum[:] = 0
     nflag = 0
     rejected = 0
@@ -857,24 +880,36 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 flagged[nflag, 0] = v
                 flagged[nflag, 1] = u
                 nflag += 1
-        # 4. support: 8-neighbours within jump (vectorised inside, scalar at the border)
+        # 4. support: 8-neighbours within jump. The relation is symmetric between two
+        # decoded pixels, so each pair is tested once: per row the right, down,
+        # down-right and down-left pairs (index u + 1 = pixel u, the pads stay 0); the
+        # row above's down pairs are this row's up pairs. Only decoded pixels use it.
         if use_support:
-            if v == 0 or v == height - 1:
+            down, down_above = pair_down[v & 1], pair_down[1 - (v & 1)]
+            right_down, right_down_above = pair_down_right[v & 1], pair_down_right[1 - (v & 1)]
+            left_down, left_down_above = pair_down_left[v & 1], pair_down_left[1 - (v & 1)]
+            row = line[v]
+            for u in range(width - 1):
+                pair_right[u + 1] = _pair_close(row[u], row[u + 1], jump)
+            pair_right[width] = 0
+            if v + 1 < height:
+                row_below = line[v + 1]
                 for u in range(width):
-                    support_row[u] = _support_at(line, v, u, line[v, u], jump)
+                    down[u + 1] = _pair_close(row[u], row_below[u], jump)
+                for u in range(width - 1):
+                    right_down[u + 1] = _pair_close(row[u], row_below[u + 1], jump)
+                for u in range(1, width):
+                    left_down[u + 1] = _pair_close(row[u], row_below[u - 1], jump)
+                right_down[width] = 0
+                left_down[1] = 0
             else:
-                support_row[0] = _support_at(line, v, 0, line[v, 0], jump)
-                support_row[width - 1] = _support_at(line, v, width - 1,
-                                                     line[v, width - 1], jump)
-                for u in range(1, width - 1):
-                    k = line[v, u]
-                    c = np.int32(0)
-                    for dv in range(-1, 2):
-                        for du in range(-1, 2):
-                            nb = line[v + dv, u + du]
-                            d = nb - k
-                            c += np.int32((nb >= 0) & (d <= jump) & (d >= -jump))
-                    support_row[u] = c - 1      # the pixel itself counted once
+                down[:] = 0
+                right_down[:] = 0
+                left_down[:] = 0
+            for u in range(width):
+                support_row[u] = (pair_right[u] + pair_right[u + 1] + down_above[u + 1]
+                                  + down[u + 1] + right_down_above[u] + right_down[u + 1]
+                                  + left_down_above[u + 2] + left_down[u + 1])
         # 5. line choice, support filter, triangulation (vectorised when analytic)
         if refine:
             for u in range(width):
@@ -918,59 +953,66 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         rejected += row_rejected
         valid += row_valid
     # refit, without the off pixels, every pixel whose window holds one (the column
-    # code's second fit; windows without an off pixel keep their first fit). off_mask bit
-    # 1 = off pixel, bit 2 = refitted already (a pixel near several off pixels is
-    # refitted once: the fit depends only on the complete off set)
+    # code's second fit; windows without an off pixel keep their first fit). A pixel's
+    # refit depends only on its run and the off flags, so each is queued once.
+    queued = np.zeros((height if nflag else 0, width), np.uint8)
+    queue = np.empty((nflag * (2 * half + 1), 2), np.int32)
+    nqueue = 0
     for i in range(nflag):
         v0 = flagged[i, 0]
         u = flagged[i, 1]
         s = run_start[v0, u]
         e = v0
-        while e + 1 < min(v0 + 2 * half + 1, height) and run_start[e + 1, u] == s:
+        while e + 1 < min(v0 + half + 1, height) and run_start[e + 1, u] == s:
             e += 1
-        for v in range(max(v0 - half, s), min(v0 + half, e) + 1):
-            if off_mask[v, u] & 2:
-                continue
-            off_mask[v, u] |= 2
-            lo = max(v - half, s)
-            hi = min(v + half, e)
-            c = 0.0
-            sv = 0.0
-            skk = 0.0
+        for v in range(max(v0 - half, s), e + 1):
+            if queued[v, u] == 0:
+                queued[v, u] = 1
+                queue[nqueue, 0] = v
+                queue[nqueue, 1] = u
+                nqueue += 1
+    for i in range(nqueue):
+        v = queue[i, 0]
+        u = queue[i, 1]
+        s = run_start[v, u]
+        lo = max(v - half, s)
+        hi = v
+        while hi + 1 < min(v + half + 1, height) and run_start[hi + 1, u] == s:
+            hi += 1
+        c = 0.0
+        sv = 0.0
+        skk = 0.0
+        for j in range(lo, hi + 1):
+            w = 1.0 - off_mask[j, u]
+            c += w
+            sv += w * (j - s)
+            skk += w * line[j, u]
+        k = line[v, u]
+        f = np.nan
+        if c >= 2.5:
+            mk = skk / c
+            mv = sv / c
+            cvv = 0.0
+            cvk = 0.0
             for j in range(lo, hi + 1):
-                w = 1.0 - (off_mask[j, u] & 1)
-                c += w
-                sv += w * (j - s)
-                skk += w * line[j, u]
-            k = line[v, u]
-            f = np.nan
-            if c >= 2.5:
-                mk = skk / c
-                mv = sv / c
-                cvv = 0.0
-                cvk = 0.0
-                for j in range(lo, hi + 1):
-                    w = 1.0 - (off_mask[j, u] & 1)
-                    dj = (j - s) - mv
-                    cvv += w * dj * dj
-                    cvk += w * dj * (line[j, u] - mk)
-                slope = cvk / cvv if cvv > 1e-6 else 0.0
-                f = mk + slope * ((v - s) - mv)
-            ln = np.float64(np.float32(f)) if f == f else np.float64(k)
-            was = out_depth[v, u] == out_depth[v, u]
-            keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
-            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
-                                  ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                                  steps, lines_max)
-            keep = keep and z >= min_depth and z <= max_depth
-            out_line[v, u] = ln if keep else np.nan
-            out_depth[v, u] = z if keep else np.nan
-            valid += (1 if keep else 0) - (1 if was else 0)
+                w = 1.0 - off_mask[j, u]
+                dj = (j - s) - mv
+                cvv += w * dj * dj
+                cvk += w * dj * (line[j, u] - mk)
+            slope = cvk / cvv if cvv > 1e-6 else 0.0
+            f = mk + slope * ((v - s) - mv)
+        ln = np.float64(np.float32(f)) if f == f else np.float64(k)
+        was = out_depth[v, u] == out_depth[v, u]
+        keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
+        z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
+                              ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
+                              steps, lines_max)
+        keep = keep and z >= min_depth and z <= max_depth
+        out_line[v, u] = ln if keep else np.nan
+        out_depth[v, u] = z if keep else np.nan
+        valid += (1 if keep else 0) - (1 if was else 0)
     for i in range(nflag):
-        v0 = flagged[i, 0]
-        u = flagged[i, 1]
-        for v in range(max(v0 - half, 0), min(v0 + half, height - 1) + 1):
-            off_mask[v, u] = 0
+        off_mask[flagged[i, 0], flagged[i, 1]] = 0
     return rejected, valid, nflag
 
 
@@ -979,25 +1021,26 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
     return line_centre + line_focal * (alpha - z * ray_a) / (z * ray_b - beta)
 
 
-@_jit
-def _select_kth(buf, n, k):
-    """Return the ``k``-th smallest (0-based) of ``buf[:n]``, reordering ``buf[:n]`` in place.
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _kth_smallest(values, n, k):
+    """Return the ``k``-th smallest (0-based) of ``values[:n]`` (finite), reordered in place.
 
-    Hoare's selection: expected O(n), no allocation (``np.sort`` copies per call).
+    Quickselect (Hoare partition, middle pivot): the value ``np.sort(values[:n])[k]``
+    without sorting or allocating.
     """
-    lo, hi = 0, n - 1
+    lo = 0
+    hi = n - 1
     while lo < hi:
-        pivot = buf[(lo + hi) // 2]
-        i, j = lo, hi
+        pivot = values[(lo + hi) // 2]
+        i = lo
+        j = hi
         while i <= j:
-            while buf[i] < pivot:
+            while values[i] < pivot:
                 i += 1
-            while buf[j] > pivot:
+            while values[j] > pivot:
                 j -= 1
             if i <= j:
-                tmp = buf[i]
-                buf[i] = buf[j]
-                buf[j] = tmp
+                values[i], values[j] = values[j], values[i]
                 i += 1
                 j -= 1
         if k <= j:
@@ -1005,15 +1048,18 @@ def _select_kth(buf, n, k):
         elif k >= i:
             lo = i
         else:
-            return buf[k]
-    return buf[k]
+            break
+    return values[k]
 
 
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, monotone, gate, out):
-    """One lower-envelope pass (``core.surface_envelope``); ``out`` = new lines.
+                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves):
+    """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
+
+    ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
+    row-major order (Jacobi: every test reads the lines before this pass).
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1028,7 +1074,6 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     buf = np.empty(size * size)
     changed = 0
     gated = gate.size > 0
-    out[:, :] = line
     for v in range(height):
         for u in range(width):
             if gated and gate[v, u] == 0:
@@ -1051,9 +1096,6 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             a = np.float64(ray_a[v, u])
             b = np.float64(ray_b[v, u])
             li = np.float64(k)
-            # same surface: |zi / zj − 1| < rel_tol, i.e. z_near < zj < z_far
-            z_near = zi / (1.0 + rel_tol)
-            z_far = zi / (1.0 - rel_tol) if rel_tol < 1.0 else math.inf
             # depth at which this pixel would see line li − threshold: a neighbour is a
             # suspect only beyond it (monotone law); a 1e-6 margin keeps the exact test
             z_thr = -1.0
@@ -1076,28 +1118,40 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                     if use_thr and ((monotone < 0 and zj < z_lo)
                                     or (monotone > 0 and zj > z_hi)):
                         continue
-                    if line[y, x] < 0 or not (zj > z_near and zj < z_far):
+                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
                         continue
                     c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
                     if li - c > threshold:
                         suspect = True
             if not suspect:
                 continue
-            # the window's candidates: with a monotone law the line is a monotone function
-            # of depth, so the quantile of the lines is the line of the depth quantile —
-            # select among depths (no division per neighbour), one line at the end
+            # the window's candidates: with a monotone law the line at z_j orders like
+            # z_j (distinct float32 depths are ≥ 6e-8 apart, their lines ≥ 1e-6 lines,
+            # the rounding ≈ 1e-13), so the quantile's depth is selected and one line
+            # computed; else every candidate line
             n = 0
+            maybe_below = 0     # candidates that may lie more than threshold below li
             for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-                x0, x1 = max(u - radius, 0), min(u + radius + 1, width)
+                x0 = max(u - radius, 0)
+                x1 = min(u + radius + 1, width)
                 if monotone != 0:
-                    for x in range(x0, x1):     # branch-free: write, count if it belongs
+                    # branch free (wall and twig pixels mix here): store, count if kept;
+                    # no pole at z > 0, so a finite depth has a finite line. With z_thr
+                    # only the candidates that may lie below it are stored: when more
+                    # than `rank` do, the quantile is one of them, with the same rank
+                    # from its end (every candidate beyond it is stored too)
+                    for x in range(x0, x1):
                         zj = np.float64(depth[y, x])
-                        buf[n] = zj
-                        n += np.int64((zj > z_near) & (zj < z_far) & (line[y, x] >= 0))
+                        keep = ((line[y, x] >= 0) & (zj > 0) & (zj < np.inf)
+                                & ~(abs(zi / zj - 1.0) >= rel_tol))
+                        below = keep & ((zj >= z_lo) if monotone < 0 else (zj <= z_hi))
+                        buf[maybe_below] = zj
+                        n += np.int64(keep)
+                        maybe_below += np.int64(below if use_thr else keep)
                     continue
                 for x in range(x0, x1):
                     zj = np.float64(depth[y, x])
-                    if line[y, x] < 0 or not (zj > z_near and zj < z_far):
+                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
                         continue
                     c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
                     if math.isfinite(c):
@@ -1106,35 +1160,45 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             if n < min_count:
                 continue
             rank = int(math.floor(quantile * (n - 1)))
-            if use_thr:
-                # exact pre-test without the selection: the reference is more than
-                # `threshold` below only if more than `rank` candidates lie beyond z_thr
-                # (z_lo / z_hi: with the margin). The quantile is then one of those: keep
-                # only them (in place, branch-free) and select among fewer.
-                beyond = 0
-                for i in range(n):
-                    zj = buf[i]
-                    buf[beyond] = zj
-                    beyond += np.int64((zj > z_lo) if monotone < 0 else (zj < z_hi))
-                if beyond <= rank:
-                    continue
-                n = beyond
-            if monotone < 0:        # smallest lines = largest depths
-                ref = _line_at_depth(_select_kth(buf, n, n - 1 - rank), a, b, line_centre,
+            if monotone != 0 and use_thr and maybe_below <= rank:
+                continue    # the reference (rank-th lowest line) is surely not that low
+            m = maybe_below     # monotone: the stored candidates (all when not use_thr)
+            if monotone < 0:        # the lowest lines at the largest depths
+                ref = _line_at_depth(_kth_smallest(buf, m, m - 1 - rank), a, b, line_centre,
                                      line_focal, alpha, beta)
             elif monotone > 0:
-                ref = _line_at_depth(_select_kth(buf, n, rank), a, b, line_centre,
+                ref = _line_at_depth(_kth_smallest(buf, m, rank), a, b, line_centre,
                                      line_focal, alpha, beta)
             else:
-                ref = _select_kth(buf, n, rank)
+                ref = _kth_smallest(buf, n, rank)
             if li - ref > threshold:
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
                 pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
                 excess_new = t - (line_start[new] + pn) - law_offset
                 if excess_now > 0 and excess_new * cos_min <= excess_now:
-                    out[v, u] = new
+                    moves[changed, 0] = v
+                    moves[changed, 1] = u
+                    moves[changed, 2] = new
                     changed += 1
     return changed
+
+
+@_jit
+def envelope_region(moves, count, radius, gate, out):
+    """Mark (1) the pixels within ``radius`` (Chebyshev) of the first ``count`` moves.
+
+    ``moves`` (≥ count, 3) int32 ``(v, u, line)`` of :func:`envelope_lines`; ``gate``
+    (H, W) uint8 (size 0: none): only pixels with a nonzero flag are marked; ``out``
+    (H, W) uint8, zero on entry: the next envelope pass's gate.
+    """
+    height, width = out.shape
+    gated = gate.size > 0
+    for i in range(count):
+        v = moves[i, 0]
+        u = moves[i, 1]
+        for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+            for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                out[y, x] = gate[y, x] if gated else 1
 
 
 @_jit
@@ -1164,6 +1228,9 @@ def second_layer(hist, min_votes, nearer, out):
             smooth[i] = s
             if s > smooth[dom]:
                 dom = i
+        if total - smooth[dom] < min_votes:
+            out[b] = -1          # every bin sum clear of dom ± 1 is at most what is left
+            continue
         second = 0
         best = -np.inf
         for i in range(n):
@@ -1201,8 +1268,8 @@ def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b,
     a1 = tv - scan_start_us - po - line_period_us
     f0 = a0 * inv_period
     f1 = a1 * inv_period
-    i0 = int((f0 - math.floor(f0)) * nbins)
-    i1 = int((f1 - math.floor(f1)) * nbins)
+    i0 = int((f0 - np.floor(f0)) * nbins)
+    i1 = int((f1 - np.floor(f1)) * nbins)
     if i0 >= nbins:
         i0 = nbins - 1
     if i1 >= nbins:
@@ -1269,3 +1336,192 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
                 tsum[b] += rel
         used += 1
     return used, oob, outside, pixels
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _mod_like_numpy(a, b):
+    """``np.mod(a, b)`` for b > 0, bit for bit (fmod, then shifted into ``[0, b)``)."""
+    m = np.fmod(a, b)
+    if m != 0.0:
+        if m < 0.0:
+            m += b
+    else:
+        m = 0.0
+    return m
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _block_distance2(tmean, latency, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
+                     scan_start_us, line_period_us, lines, line_centre, line_focal, alpha,
+                     beta):
+    """``BlockModel.distance2`` of one block, the numpy path's arithmetic in its order."""
+    tc = tmean - latency
+    inv = 1.0 / line_period_us
+    ke = 2.0 * np.floor((tc - pe - scan_start_us) * inv * 0.5 + 0.5)
+    ko = 2.0 * np.floor(((tc - po - scan_start_us) * inv - 1.0) * 0.5 + 0.5) + 1.0
+    re = abs(tc - (scan_start_us + ke * line_period_us + pe))
+    ro = abs(tc - (scan_start_us + ko * line_period_us + po))
+    k = ke if re <= ro else ko
+    k = min(max(k, 0.0), lines - 1.0)
+    b = (k - line_centre) / line_focal
+    z = (alpha + beta * b) / (ray_a + ray_b * b)
+    if not (math.isfinite(z) and z > 0.0):
+        z = 1.0
+    z = min(max(z, 0.05), 50.0)
+    return _block_distance2_at_depth(z, rx, ry, cx, cy, cz)
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _block_distance2_at_depth(z, rx, ry, cx, cy, cz):
+    """``BlockModel.distance2_at_depth`` of one block (numpy's summation order)."""
+    px = rx * z - cx
+    py = ry * z - cy
+    pz = 1.0 * z - cz
+    return px * px + py * py + pz * pz
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _law_us(x, law_offset, law_coeffs):
+    """``LatencyPrior.law_us`` at one ``1 / I``."""
+    out = law_offset
+    power = 1.0
+    for c in law_coeffs:
+        power = power * x
+        out = out + c * power
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _unwrap_block(value_mod, fixed_d2, tmean, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
+                  scan_start_us, line_period_us, lines, line_centre, line_focal, alpha,
+                  beta, law_offset, law_coeffs, reflectance_max, tolerance_us, period):
+    """``unwrap_to_floor`` of one block (``fixed_d2`` ≥ 0: the distance is given)."""
+    latency = value_mod
+    for _ in range(2):
+        if fixed_d2 >= 0.0:
+            d2 = fixed_d2
+        else:
+            d2 = _block_distance2(tmean, latency, pe, po, ray_a, ray_b, rx, ry, cx, cy, cz,
+                                  scan_start_us, line_period_us, lines, line_centre,
+                                  line_focal, alpha, beta)
+        floor = _law_us(d2 / reflectance_max, law_offset, law_coeffs)
+        m = max(math.ceil((floor - tolerance_us - value_mod) / period), 0.0)
+        latency = value_mod + m * period
+    return latency
+
+
+@_jit
+def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, ray_b, ray_x,
+                   ray_y, centre, scan_start_us, line_period_us, lines, line_centre,
+                   line_focal, alpha, beta, law_offset, law_coeffs, reflectance_max,
+                   tolerance_us, min_votes, alias_ratio, neighbour_radius, time_offset_us,
+                   nby, nbx, out_latency, out_ambiguous):
+    """``latency_field.resolve_blocks`` in one pass over the blocks, bit for bit.
+
+    Per block (arrays (blocks,), float64 unless said): ``votes`` int, ``tmean`` the mean
+    time [µs] of its votes, ``fixed_d2`` the squared projector distance [m²] when known
+    (size 0: from ``tmean`` and the trial latency, ``BlockModel.distance2``), the block
+    centre's phases and rays; ``law_coeffs`` the time-map law. Blocks with fewer than
+    ``min_votes`` votes are skipped (NaN, not ambiguous). ``out_latency`` (blocks,) float64
+    [µs] and ``out_ambiguous`` (blocks,) bool are overwritten.
+    """
+    nblocks = hist.shape[0]
+    period = 2.0 * line_period_us
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    has_d2 = fixed_d2.size > 0
+    c1 = np.empty(nblocks)
+    c2 = np.empty(nblocks)
+    tie = np.zeros(nblocks, np.bool_)
+    l2 = np.empty(nblocks)
+    hs = np.empty(hist.shape[1])
+    pad = np.empty(hist.shape[1] + 4)
+    any_ambiguous = False
+    for b in range(nblocks):
+        out_ambiguous[b] = False
+        if votes[b] < min_votes:
+            out_latency[b] = np.nan
+            continue
+        c1[b], c2[b], tie[b] = _block_peak(hist, b, period, alias_ratio, hs, pad)
+        d2 = fixed_d2[b] if has_d2 else -1.0
+        v1 = _mod_like_numpy(c1[b] + time_offset_us, period)
+        out_latency[b] = _unwrap_block(
+            v1, d2, tmean[b], phase_even[b], phase_odd[b], ray_a[b], ray_b[b], ray_x[b],
+            ray_y[b], cx, cy, cz, scan_start_us, line_period_us, lines, line_centre,
+            line_focal, alpha, beta, law_offset, law_coeffs, reflectance_max, tolerance_us,
+            period)
+        if tie[b]:
+            out_ambiguous[b] = True
+            any_ambiguous = True
+            v2 = _mod_like_numpy(c2[b] + time_offset_us, period)
+            l2[b] = _unwrap_block(
+                v2, d2, tmean[b], phase_even[b], phase_odd[b], ray_a[b], ray_b[b],
+                ray_x[b], ray_y[b], cx, cy, cz, scan_start_us, line_period_us, lines,
+                line_centre, line_focal, alpha, beta, law_offset, law_coeffs,
+                reflectance_max, tolerance_us, period)
+    if not any_ambiguous:
+        return
+    window = np.empty((2 * neighbour_radius + 1) ** 2)
+    choice = np.empty(nblocks)
+    for b in range(nblocks):
+        if not out_ambiguous[b]:
+            continue
+        a = out_latency[b]
+        c = l2[b]
+        floor_choice = np.nan if (a != a or c != c) else min(a, c)
+        choice[b] = floor_choice
+        if neighbour_radius <= 0:
+            continue
+        by = b // nbx
+        bx = b - by * nbx
+        n = 0
+        for y in range(max(by - neighbour_radius, 0), min(by + neighbour_radius + 1, nby)):
+            for x in range(max(bx - neighbour_radius, 0),
+                           min(bx + neighbour_radius + 1, nbx)):
+                j = y * nbx + x
+                value = out_latency[j]
+                if not out_ambiguous[j] and math.isfinite(value):
+                    window[n] = value
+                    n += 1
+        if n == 0:
+            continue
+        sorted_values = np.sort(window[:n])
+        ref = 0.5 * (sorted_values[(n - 1) // 2] + sorted_values[n // 2])
+        best = np.inf
+        pick = np.nan
+        for cand in (a, c, a + period, c + period):
+            dist = abs(cand - ref)
+            if dist != dist:          # np.argmin / np.min: a NaN wins, not decisive
+                best = np.nan
+                break
+            if dist < best:
+                best = dist
+                pick = cand
+        if best < 0.125 * period:
+            choice[b] = pick
+    for b in range(nblocks):
+        if out_ambiguous[b]:
+            out_latency[b] = choice[b]
+
+
+@_jit
+def block_inverse_reflectance(tmean, filled, latency, phase_even, phase_odd, ray_a, ray_b,
+                              ray_x, ray_y, centre, scan_start_us, line_period_us, lines,
+                              line_centre, line_focal, alpha, beta, law_offset, law_coeff,
+                              out):
+    """``1/q = (1/I) / d²`` per block for a one-coefficient law (numpy path's arithmetic).
+
+    ``filled`` (blocks,) the block latencies with gaps filled [µs], ``latency`` the
+    unfilled ones (NaN = no votes: ``out`` NaN there); ``out`` (blocks,) float64 [1/m²].
+    """
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    for b in range(tmean.size):
+        if not math.isfinite(latency[b]):
+            out[b] = np.nan
+            continue
+        lat = filled[b]
+        d2 = _block_distance2(tmean[b], lat, phase_even[b], phase_odd[b], ray_a[b],
+                              ray_b[b], ray_x[b], ray_y[b], cx, cy, cz, scan_start_us,
+                              line_period_us, lines, line_centre, line_focal, alpha, beta)
+        inverse_current = max((lat - law_offset) / law_coeff, 0.0) \
+            if lat > law_offset else 0.0
+        out[b] = inverse_current / max(d2, 1e-6)
