@@ -72,6 +72,7 @@ class NodeConfig:
     organized_cloud: bool
     publish_points: bool
     skip_when_behind: bool
+    events_history: int
     event_camera_topic: str
     backend: str
 
@@ -124,13 +125,13 @@ class DepthNode(Node):
         self._points_pub = self.create_publisher(PointCloud2, 'depth/points', SENSOR_QOS)
         self._info_pub = self.create_publisher(CameraInfo, 'depth/camera_info', SENSOR_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        # 500 packets (0.5 s of stream) of reader history, as spectral_node: the callback
-        # only queues, but the worker's Python stretches hold the GIL; 100 lost packets on
-        # a loaded replay
-        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(500))
+        # reader history: 100 packets live (a deeper one measured 2.1 s of latency at
+        # 15 scans/s — a busy node then works through stale packets), 500+ on replay
+        history = self.node_config.events_history
+        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(history))
         if EcosystemEventPacket is not None and self.node_config.event_camera_topic:
             self.create_subscription(EcosystemEventPacket, self.node_config.event_camera_topic,
-                                     self._on_events, events_qos(500))
+                                     self._on_events, events_qos(history))
         self.create_subscription(RigState, 'rig_state', self._on_rig_state,
                                  rig_state_qos())
         self.create_subscription(CameraInfo, 'camera_info', self._on_camera_info,
@@ -214,6 +215,11 @@ class DepthNode(Node):
                                           'skip a completed scan when newer data waits '
                                           '(bounded latency live); false: every scan (bag '
                                           'replay)', read_only=True),
+            events_history=declare_int(self, 'events_history', 100, 1, 10000,
+                                       'packets the events reader keeps while the node is '
+                                       'busy [packets]: small bounds the latency live '
+                                       '(older packets are lost, counted), large loses '
+                                       'none on bag replay', read_only=True),
             event_camera_topic=declare_str(self, 'event_camera_topic', 'event_camera/events',
                                            'event_camera_msgs/EventPacket topic (used when '
                                            'that package is importable; empty = off)',

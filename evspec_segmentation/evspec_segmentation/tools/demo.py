@@ -398,7 +398,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     # generous timeouts: on a loaded 2-core machine the rig simulation runs slower than real time
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
-    nodes = {'depth_node': {} if live else {'skip_when_behind': False},
+    nodes = {'depth_node': {} if live else {'skip_when_behind': False,
+                                            'events_history': 1000},
              'spectral_node': spectral}
     if not chart:
         nodes['segmentation_node'] = {'sync_tolerance_s': 2.0 if live else 60.0,
