@@ -23,6 +23,8 @@ ARGUMENTS = {
     'calibration': ('portable', 'rig calibration: portable, lab or a YAML path'),
     'scene': ('canopy', 'sim: virtual-rig scene'),
     'spectral_mode': ('live', 'spectral_node: live (sweep action) or replay (recorded sweeps)'),
+    'reflectance_max': ('1.0', 'depth: brightest surface expected at the scan laser, x the '
+                               '99 % panel (0.15 for a canopy under the 638 nm laser)'),
     'sync_tolerance_s': ('0.5', 'segmentation: max stamp difference of a colour/depth pair'),
     'use_sim_time': ('false', 'follow /clock'),
 }
@@ -43,7 +45,9 @@ def generate_launch_description():
                                   'calibration': config['calibration'],
                                   'scene': config['scene']}]),
         Node(package='evspec_depth', executable='depth_node', namespace=namespace,
-             output='screen', parameters=[common, {'calibration': config['calibration']}]),
+             output='screen', parameters=[common, {'calibration': config['calibration'],
+                                                   'reflectance_max':
+                                                       config['reflectance_max']}]),
         Node(package='evspec_spectral', executable='spectral_node', namespace=namespace,
              output='screen', parameters=[common, {'calibration': config['calibration'],
                                                    'mode': config['spectral_mode']}]),

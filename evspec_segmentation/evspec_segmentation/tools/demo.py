@@ -45,6 +45,9 @@ OUTPUT_TOPICS = ('depth/image', 'depth/camera_info', 'spectral/cube', 'spectral/
 SAMPLE_BAG = Path('bags') / 'masoala_canopy'
 REPLAY_RATE = 0.5
 """Default driver time factor of the bag replay (``--rate``)."""
+CANOPY_REFLECTANCE_MAX = 0.15
+"""depth_node ``reflectance_max`` in the canopy phase: the brightest canopy surface at the
+scan laser, x the 99 % panel (default 1.0 suits the chart's white patches)."""
 LIVE_CANOPY = {'scene': 'canopy', 'seed': 21, 'distance_m': 0.9}
 CHART = {'scene': 'color_chart', 'seed': 0, 'distance_m': 0.6}
 RGB_GOAL = {'sweep_bias': 'bias_pr', 'start': 1800, 'stop': 975, 'steps': 30, 'flashes': 2}
@@ -398,8 +401,12 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     # generous timeouts: on a loaded 2-core machine the rig simulation runs slower than real time
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
-    nodes = {'depth_node': {} if live else {'skip_when_behind': False,
-                                            'events_history': 1000},
+    depth = {} if live else {'skip_when_behind': False, 'events_history': 1000}
+    if not chart:
+        # the canopy's brightest surfaces at the 638 nm scan laser: bark 12.5 %, the far
+        # wall 15.6 % (leaves 5-7 %): the latency floor's prior (evspec_depth README)
+        depth['reflectance_max'] = CANOPY_REFLECTANCE_MAX
+    nodes = {'depth_node': depth,
              'spectral_node': spectral}
     if not chart:
         nodes['segmentation_node'] = {'sync_tolerance_s': 2.0 if live else 60.0,
