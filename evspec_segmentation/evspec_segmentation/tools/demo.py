@@ -463,6 +463,17 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         else:
             _wait(lambda: observer.diag('evspec_driver', '_message') == 'source finished',
                   expected_s + 60, progress, elapsed_fraction(expected_s), stage)
+            # the depth node may still work through queued scans: wait until no new depth
+            # image came for 3 s (so every recorded scan is counted)
+            last = {'count': -1, 'since': time.monotonic()}
+
+            def depth_settled():
+                count = observer.count('depth')
+                if count != last['count']:
+                    last.update(count=count, since=time.monotonic())
+                return time.monotonic() - last['since'] > 3.0
+
+            _wait(depth_settled, 60, progress, lambda: 0.93, stage)
         _wait(lambda: observer.count('rgb') > 0, 60, progress, lambda: 0.95, stage)
         if not chart:   # labels exist only once a colour image came (after the sweep)
             _wait(lambda: observer.count('labels') > 0, 60, progress, lambda: 0.97, stage)
