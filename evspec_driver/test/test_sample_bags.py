@@ -349,3 +349,13 @@ def test_generator_script_is_lint_clean():
     from evspec_driver.testing import flake8_errors, pep257_errors
     assert flake8_errors(BAGS) == []
     assert pep257_errors(BAGS) == 0
+
+
+def test_qos_override_file_gives_rig_state_the_driver_history():
+    import yaml
+    from evspec_driver.ros_utils import RIG_STATE_DEPTH
+    with open(BAGS / 'qos_overrides.yaml') as stream:
+        overrides = yaml.safe_load(stream)
+    assert overrides == {'/rig_state': {'reliability': 'reliable',
+                                        'durability': 'transient_local',
+                                        'history': 'keep_last', 'depth': RIG_STATE_DEPTH}}
