@@ -12,7 +12,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 from rclpy._rclpy_pybind11 import RCLError
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
@@ -112,6 +112,10 @@ def run_node(node_factory, args=None, program=None):
     # A crash in native code (DDS, OpenCV, numba) prints every thread's Python stack.
     faulthandler.enable()
     rclpy.init(args=args)
+    # The executor exists before the node logs "ready": a Ctrl-C right after "ready" that
+    # landed inside rclpy.spin's lazy executor construction left a half-built executor
+    # whose finaliser crashed the process (SIGSEGV, 2 in 25 runs of the start/stop test).
+    executor = SingleThreadedExecutor()
     node = None
     # SIGTERM (e.g. from a process supervisor) ends the spin like Ctrl-C does.
     signal.signal(signal.SIGTERM, _interrupt)
@@ -121,7 +125,8 @@ def run_node(node_factory, args=None, program=None):
         except (ValueError, OSError) as error:
             print(f'{program or "node"}: {error}', file=sys.stderr)
             return 2
-        rclpy.spin(node)
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:
@@ -130,6 +135,7 @@ def run_node(node_factory, args=None, program=None):
         if rclpy.ok():
             raise
     finally:
+        executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
