@@ -1,6 +1,7 @@
 """Smoke tests of the tools (quick modes): each prints one JSON object as its last line."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,6 +39,44 @@ def test_depth_offline(recording, tmp_path, capsys, source):
     assert (out / 'depth_0001.png').stat().st_size > 100
     from evspec_depth.core.io import read_ply
     assert read_ply(out / 'depth_0001.ply').shape == (have.sum(), 3)
+
+
+CANOPY_BAG = Path(__file__).resolve().parents[2] / 'bags' / 'masoala_canopy'
+
+
+@pytest.mark.skipif(not (CANOPY_BAG / 'metadata.yaml').exists(),
+                    reason='bags/masoala_canopy not generated (python bags/generate_bags.py)')
+def test_depth_offline_scores_a_bag_against_its_ground_truth(tmp_path, capsys):
+    from evspec_depth.tools import depth_offline
+    args = ['--input', str(CANOPY_BAG), '--out', str(tmp_path), '--no-png', '--no-ply',
+            '--max-scans', '2']
+    scores = {}
+    for reflectance_max in ('1.0', '0.15'):
+        assert depth_offline.main(args + ['--reflectance-max', reflectance_max]) == 0
+        scores[reflectance_max] = last_json(capsys)['vs_ground_truth']
+    for s in scores.values():
+        assert 0.8 < s['fill_rate'] < 0.95 and s['pixels'] > 100_000
+    # the canopy prior (brightest canopy surface at 638 nm) pulls the leaves onto their line
+    assert scores['0.15']['median_abs_cm'] < 0.7 * scores['1.0']['median_abs_cm']
+    assert scores['0.15']['within_1cm'] > scores['1.0']['within_1cm'] + 0.1
+
+
+def test_pixel_depth_errors_counts_fill_and_errors_on_the_mask():
+    from evspec_depth.core.metrics import pixel_depth_errors
+    truth = np.full((4, 5), 1.0)
+    truth[0, 0] = np.nan                          # no truth: not evaluated
+    depth = truth + 0.005
+    depth[1, :] = np.nan                          # 5 unfilled
+    depth[2, 0] = 1.03                            # one 3 cm error
+    mask = np.ones((4, 5), bool)
+    mask[3, :] = False
+    out = pixel_depth_errors(depth, truth, mask)
+    assert out['pixels'] == 9 and out['fill_rate'] == pytest.approx(9 / 14)
+    assert out['median_abs_cm'] == pytest.approx(0.5)
+    assert out['within_1cm'] == pytest.approx(8 / 9)
+    assert out['rmse_cm'] == pytest.approx(100 * np.sqrt((8 * 0.005 ** 2 + 0.03 ** 2) / 9))
+    empty = pixel_depth_errors(np.full((4, 5), np.nan), truth, mask)
+    assert empty['pixels'] == 0 and empty['fill_rate'] == 0.0 and empty['rmse_cm'] is None
 
 
 def test_depth_offline_refuses_a_calibration_of_another_size(recording, tmp_path, capsys):

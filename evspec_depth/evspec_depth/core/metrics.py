@@ -176,6 +176,27 @@ def _rms(values):
     return float(np.sqrt(np.mean(np.square(values)))) if len(values) else None
 
 
+def pixel_depth_errors(depth, gt_depth, eval_mask):
+    """Per-pixel depth error against a ground-truth depth image (no alignment), in cm.
+
+    ``depth``, ``gt_depth`` (H, W) [m] (NaN = none); ``eval_mask`` (H, W) bool: the pixels
+    that should have depth. Returns ``{pixels, fill_rate, rmse_cm, median_abs_cm,
+    within_1cm}`` (the errors over the filled ones; None where nothing is filled).
+    """
+    depth = np.asarray(depth, np.float64)
+    mask = np.asarray(eval_mask, bool) & np.isfinite(gt_depth)
+    have = mask & np.isfinite(depth)
+    n_eval = int(np.count_nonzero(mask))
+    err = np.abs(depth[have] - np.asarray(gt_depth, np.float64)[have])
+    out = {'pixels': int(err.size),
+           'fill_rate': float(err.size / n_eval) if n_eval else None,
+           'rmse_cm': None, 'median_abs_cm': None, 'within_1cm': None}
+    if err.size:
+        out.update(rmse_cm=_scale(_rms(err)), median_abs_cm=_scale(float(np.median(err))),
+                   within_1cm=float(np.count_nonzero(err < 0.01) / err.size))
+    return out
+
+
 def evaluate(depth, gt_depth, gt_points, gt_normals, ray_x, ray_y, eval_mask, raycaster,
              thin_mask=None, align=True):
     """Metrics (dict, lengths in cm) of a depth image on the evaluation pixels.

@@ -1,4 +1,4 @@
-"""Helpers shared by the evspec_depth tools: JSON output, percentiles, config options."""
+"""Helpers shared by the evspec_depth tools: JSON, percentiles, options, bag ground truth."""
 
 import json
 import sys
@@ -60,3 +60,38 @@ def fail(program, message, code=2):
     """Print ``program: message`` on stderr and return ``code``."""
     print(f'{program}: {message}', file=sys.stderr)
     return code
+
+
+GROUND_TRUTH_TOPICS = ('/ground_truth/depth', '/ground_truth/labels', '/ground_truth/lit')
+
+
+def bag_ground_truth(path):
+    """Ground-truth images a bag carries (the sample bags in ``bags/``), or {} if none.
+
+    Returns ``{'depth': (H, W) float32 [m], 'labels': (H, W) uint8 (0 background, 1 leaf,
+    2 branch), 'lit': (H, W) bool}`` for the topics present (the first message of each).
+    """
+    from evspec_depth.conversions import image_to_numpy
+    from evspec_driver.core.bags import BagReader, deserialize
+    truth = {}
+    with BagReader(path) as reader:
+        names = [t.name for t in reader.topics()
+                 if t.name in GROUND_TRUTH_TOPICS and t.msgtype == 'sensor_msgs/msg/Image']
+        if not names:
+            return truth            # (an empty topic list would read every topic)
+        for topic, msgtype, _, cdr in reader.messages(topics=names):
+            key = topic.rsplit('/', 1)[-1]
+            if key not in truth:
+                truth[key] = np.array(image_to_numpy(deserialize(cdr, msgtype)))
+    if 'lit' in truth:
+        truth['lit'] = truth['lit'] > 0
+    return truth
+
+
+def truth_mask(truth):
+    """Pixels that should have depth: lit, with finite truth, on an object when labelled."""
+    depth = truth['depth']
+    mask = np.isfinite(depth) & truth.get('lit', True)
+    if 'labels' in truth:
+        mask &= truth['labels'] > 0
+    return mask

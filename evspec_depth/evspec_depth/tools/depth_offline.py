@@ -8,7 +8,11 @@ depth (``core.stream``) over the recording and writes per scan
 - ``DIR/depth_NNNN.ply``: binary PLY of the valid points [m], camera optical frame.
 
 The last stdout line is JSON ``{"scans", "out", "fill_rate_median", "depth_ms_median",
-"counters"}``. Exit 2 on an unreadable input or a calibration that does not fit it.
+"counters"}``, plus ``"vs_ground_truth"`` when the input is a bag with
+``/ground_truth/depth`` (the sample bags): medians over the scans of
+:func:`~evspec_depth.core.metrics.pixel_depth_errors` on the lit object pixels (labels > 0
+when the bag has labels). Exit 2 on an unreadable input or a calibration that does not fit
+it.
 """
 
 import argparse
@@ -41,7 +45,9 @@ def build_parser():
 def run(args):
     """Process the recording; returns the JSON payload."""
     from evspec_depth.core import io
-    from evspec_depth.core.recordings import iter_recording, recording_geometry
+    from evspec_depth.core.metrics import pixel_depth_errors
+    from evspec_depth.core.recordings import is_bag, iter_recording, recording_geometry
+    from evspec_depth.tools.common import bag_ground_truth, truth_mask
     from evspec_depth.core.stream import DepthStream
     from evspec_driver.core.calibration import load_calibration
     calib = load_calibration(args.calib)
@@ -55,7 +61,11 @@ def run(args):
     stream = DepthStream(calib, depth_config(args), use_triggers=not args.no_triggers,
                          nominal_depth_m=args.nominal_depth_m)
     g = stream.estimator.geometry
-    written, fills, times = 0, [], []
+    truth = bag_ground_truth(args.input) if is_bag(args.input) else {}
+    truth_pixels = truth_mask(truth) if 'depth' in truth else None
+    if truth_pixels is not None and truth_pixels.shape != g.shape:
+        truth_pixels = None          # recorded for another sensor size: no scores
+    written, fills, times, scores = 0, [], [], []
 
     def save(items):
         nonlocal written
@@ -74,6 +84,8 @@ def run(args):
             lit = item.result.stats['pixels_with_events']
             fills.append(item.result.stats['valid'] / lit if lit else 0.0)
             times.append(item.result.ms['total'])
+            if truth_pixels is not None:
+                scores.append(pixel_depth_errors(depth, truth['depth'], truth_pixels))
             written += 1
         return bool(args.max_scans and written >= args.max_scans)
 
@@ -86,10 +98,15 @@ def run(args):
             break
     if not done:
         save(stream.flush())
-    return {'scans': written, 'out': str(out),
-            'fill_rate_median': float(np.median(fills)) if fills else None,
-            'depth_ms_median': float(np.median(times)) if times else None,
-            'counters': stream.assembler.counters}
+    payload = {'scans': written, 'out': str(out),
+               'fill_rate_median': float(np.median(fills)) if fills else None,
+               'depth_ms_median': float(np.median(times)) if times else None,
+               'counters': stream.assembler.counters}
+    if scores:
+        payload['vs_ground_truth'] = {
+            key: (float(np.median(values)) if all(v is not None for v in values) else None)
+            for key in scores[0] for values in [[s[key] for s in scores]]}
+    return payload
 
 
 def main(argv=None):

@@ -274,19 +274,13 @@ def _write_outputs(observer, out, calibration, prefix=''):
     return depth, rgb, written
 
 
-def _depth_scores(depth, truth_depth, lit):
-    """Per-pixel depth error against the ground truth on the projector-lit pixels."""
+def _depth_scores(depth, truth_depth, mask):
+    """Per-pixel depth error against the ground truth on ``mask`` (rounded for the summary)."""
     if depth is None or truth_depth is None:
         return None
-    lit = lit & np.isfinite(truth_depth)
-    have = lit & np.isfinite(depth)
-    err = depth[have] - truth_depth[have]
-    if not err.size:
-        return {'fill_rate': 0.0, 'rmse_cm': None, 'median_abs_cm': None}
-    return {'fill_rate': round(float(np.count_nonzero(have) / max(np.count_nonzero(lit), 1)), 4),
-            'rmse_cm': round(float(100 * np.sqrt(np.mean(err ** 2))), 3),
-            'median_abs_cm': round(float(100 * np.median(np.abs(err))), 3),
-            'pixels': int(err.size)}
+    from evspec_depth.core.metrics import pixel_depth_errors
+    scores = pixel_depth_errors(depth, truth_depth, mask)
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in scores.items()}
 
 
 def _iou(observer, truth_labels):
@@ -348,21 +342,14 @@ def _rates(observer, live):
 
 
 def _bag_truth(bag):
-    """Ground truth carried by a sample bag: (depth, labels, lit, scene info)."""
-    from evspec_depth import conversions as conv
-    from evspec_driver.core.bags import BagReader, deserialize
-    truth = {}
+    """Ground truth carried by a sample bag: (depth, labels, lit, duration [s])."""
+    from evspec_depth.tools.common import bag_ground_truth
+    from evspec_driver.core.bags import BagReader
     with BagReader(bag) as reader:
-        names = [t.name for t in reader.topics()
-                 if t.name in ('/ground_truth/depth', '/ground_truth/labels', '/ground_truth/lit')]
         duration_s = (reader.end_time_ns - reader.start_time_ns) / 1e9
-        for topic, msgtype, _, cdr in reader.messages(topics=names):
-            msg = deserialize(cdr, msgtype)
-            if hasattr(msg, 'encoding'):
-                truth[topic.rsplit('/', 1)[-1]] = np.array(conv.image_to_numpy(msg))
+    truth = bag_ground_truth(bag)
     depth = truth.get('depth')
-    lit = truth.get('lit')
-    lit = (lit > 0) if lit is not None else (np.isfinite(depth) if depth is not None else None)
+    lit = truth.get('lit', np.isfinite(depth) if depth is not None else None)
     return depth, truth.get('labels'), lit, duration_s
 
 
@@ -385,7 +372,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     summary = {'phase': name, 'source': 'live virtual rig' if live else str(args.bag)}
     if live:
         driver = {'backend': 'sim', 'scene': scene['scene'], 'seed': scene['seed'],
-                  'scene_distance_m': scene['distance_m'], 'rate': args.rate or 1.0}
+                  'scene_distance_m': scene['distance_m'],
+                  'rate': 1.0 if args.rate is None else args.rate}
         truth_depth, truth_labels, lit = _render_truth(calibration, scene['scene'],
                                                        scene['seed'], scene['distance_m'])
         summary['scene'] = scene
@@ -393,7 +381,7 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     else:
         truth_depth, truth_labels, lit, expected_s = _bag_truth(args.bag)
         # started last, after the other nodes report; the delay lets DDS match them first
-        rate = args.rate or REPLAY_RATE
+        rate = REPLAY_RATE if args.rate is None else args.rate
         driver = {'backend': 'bag', 'input_path': str(Path(args.bag).resolve()),
                   'rate': rate, 'loop': False, 'wait_for_subscribers': 2,
                   'start_delay_s': 1.0}
@@ -402,13 +390,11 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
     depth = {} if live else {'skip_when_behind': False, 'events_history': 1000}
+    nodes = {'depth_node': depth, 'spectral_node': spectral}
     if not chart:
         # the canopy's brightest surfaces at the 638 nm scan laser: bark 12.5 %, the far
         # wall 15.6 % (leaves 5-7 %): the latency floor's prior (evspec_depth README)
         depth['reflectance_max'] = CANOPY_REFLECTANCE_MAX
-    nodes = {'depth_node': depth,
-             'spectral_node': spectral}
-    if not chart:
         nodes['segmentation_node'] = {'sync_tolerance_s': 2.0 if live else 60.0,
                                       'stream_timeout_s': 600.0}
     nodes['driver_node'] = driver
