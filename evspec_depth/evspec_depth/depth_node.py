@@ -50,7 +50,7 @@ except ImportError:  # pragma: no cover - depends on the installation
 
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
-                   'layer_split', 'latency_block_px', 'reflectance_max',
+                   'layer_split', 'envelope', 'latency_block_px', 'reflectance_max',
                    'latency_tolerance_us')
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
 THROTTLE_S = 5.0
@@ -175,6 +175,9 @@ class DepthNode(Node):
                                               'correct each pixel latency for its distance'),
             'layer_split': declare_bool(self, 'layer_split', d.layer_split,
                                         'second latency per block for a second depth layer'),
+            'envelope': declare_bool(self, 'envelope', d.envelope,
+                                     'pull pixels decoded lines too late (grazing flanks of '
+                                     'dark surfaces) onto their surface\'s lower envelope'),
             'latency_block_px': declare_int(self, 'latency_block_px', d.latency_block_px, 4,
                                             128, 'block size of the latency field [px]'),
             'reflectance_max': declare_float(self, 'reflectance_max', d.reflectance_max,

@@ -110,6 +110,10 @@ def test_a_bad_parameter_is_refused_with_its_range(ros):
     assert not result.successful and 'time_statistic' in result.reason
     result = depth.set_parameters([Parameter('refine_half_window', value=8)])[0]
     assert result.successful
+    # the envelope is a live parameter: the next scan runs without it
+    assert depth.stream.estimator.config.envelope
+    result = depth.set_parameters([Parameter('envelope', value=False)])[0]
+    assert result.successful and depth._pending_config.envelope is False
     import pytest
     with pytest.raises(ValueError, match='min_depth_m'):
         DepthNode(context=ros.context, parameter_overrides=[

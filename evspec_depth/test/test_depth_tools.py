@@ -61,6 +61,18 @@ def test_depth_offline_scores_a_bag_against_its_ground_truth(tmp_path, capsys):
     assert scores['0.15']['within_1cm'] > scores['1.0']['within_1cm'] + 0.1
 
 
+def test_tool_flags_switch_the_envelope_and_the_layer_split_off():
+    import argparse
+
+    from evspec_depth.tools.common import add_depth_options, depth_config
+    parser = argparse.ArgumentParser()
+    add_depth_options(parser)
+    default = depth_config(parser.parse_args([]))
+    assert default.envelope and default.layer_split
+    off = depth_config(parser.parse_args(['--no-envelope', '--no-layer-split']))
+    assert not off.envelope and not off.layer_split and off.refine
+
+
 def test_pixel_depth_errors_counts_fill_and_errors_on_the_mask():
     from evspec_depth.core.metrics import pixel_depth_errors
     truth = np.full((4, 5), 1.0)

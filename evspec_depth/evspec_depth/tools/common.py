@@ -40,6 +40,12 @@ def add_depth_options(parser):
     parser.add_argument('--no-refine', action='store_true', help='integer lines only')
     parser.add_argument('--no-outlier-filter', action='store_true',
                         help='keep pixels no neighbour agrees with')
+    parser.add_argument('--no-envelope', action='store_true',
+                        help='no lower-envelope re-decode (faster; dark grazing flanks '
+                             'stay lines too late)')
+    parser.add_argument('--no-layer-split', action='store_true',
+                        help='one latency per block (faster; thin objects in front of a '
+                             'wall get the wall\'s latency)')
     parser.add_argument('--reflectance-max', type=float, default=1.0,
                         help='brightest surface vs a 99 %% panel (latency floor)')
     parser.add_argument('--backend', choices=('numba', 'numpy'), default=None,
@@ -51,6 +57,8 @@ def depth_config(args, **overrides):
     from evspec_depth.core.pipeline import DepthConfig
     values = dict(time_statistic=args.statistic, refine=not args.no_refine,
                   outlier_filter=not args.no_outlier_filter,
+                  envelope=not getattr(args, 'no_envelope', False),
+                  layer_split=not getattr(args, 'no_layer_split', False),
                   reflectance_max=args.reflectance_max, backend=args.backend)
     values.update(overrides)
     return DepthConfig(**values).validated()
