@@ -128,6 +128,27 @@ def test_depth_bench_quick(capsys):
     assert payload['events_per_scan'] > 250_000 and payload['fill_rate'] > 0.99
 
 
+def test_depth_bench_gives_the_live_node_the_timed_pipeline_options():
+    from evspec_depth.core.pipeline import DepthConfig
+    from evspec_depth.tools.depth_bench import node_overrides
+    values = {p.name: p.value for p in node_overrides(DepthConfig(envelope=False,
+                                                                  reflectance_max=0.15))}
+    assert values['envelope'] is False and values['reflectance_max'] == 0.15
+    assert values['layer_split'] is True and values['time_statistic'] == 'first'
+    assert node_overrides(None) == []
+
+
+def test_depth_bench_live_part_on_a_replayed_bag(ros_domain_id):
+    # driver_node replays a 4-scan recording of the plane (looped) in its own process;
+    # depth_node publishes depth for it on this test's private, loopback-only domain
+    from evspec_depth.core.pipeline import DepthConfig
+    from evspec_depth.tools.depth_bench import live_latency
+    out = live_latency('plane', 0.6, 2.0, rate=0.25, config=DepthConfig(envelope=False),
+                       source='bag', bag_frames=4, domain_id=ros_domain_id)
+    assert out['live_source'] == 'bag' and out['latency_ms'] is None
+    assert out['scans_per_s'] > 0 and out['node_latency_median_ms'] > 0
+
+
 def test_depth_calibrate_sim(tmp_path, capsys):
     from evspec_depth.tools import depth_calibrate
     from evspec_driver.core.calibration import load_calibration

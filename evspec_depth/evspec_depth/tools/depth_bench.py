@@ -61,6 +61,13 @@ def build_parser():
                              'the two nodes then compete for the GIL)')
     parser.add_argument('--packet-time-us', type=int, default=1000,
                         help="live part: driver_node's packet_time_us")
+    parser.add_argument('--live-source', choices=('sim', 'bag'), default='sim',
+                        help='live part: driver_node simulating the rig (sim), or replaying '
+                             'a bag of the same scene recorded first (bag: no simulation '
+                             'cost on the machine; header stamps are the recording\'s, so '
+                             'only the node part is measured)')
+    parser.add_argument('--bag-frames', type=int, default=60,
+                        help='live part with --live-source bag: scans recorded (looped)')
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
     add_depth_options(parser)
     return parser
@@ -138,13 +145,40 @@ def bench_scans(estimator, scans, warmup, repeats):
     }
 
 
+LIVE_CONFIG_FIELDS = ('time_statistic', 'refine', 'outlier_filter', 'envelope', 'layer_split',
+                      'reflectance_max')
+
+
+def node_overrides(config):
+    """depth_node parameters that give it the timed part's pipeline options."""
+    from rclpy.parameter import Parameter
+    if config is None:
+        return []
+    return [Parameter(name, value=getattr(config, name)) for name in LIVE_CONFIG_FIELDS]
+
+
 def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
-                 packet_time_us=1000):
+                 packet_time_us=1000, config=None, source='sim', bag_frames=60, seed=0,
+                 domain_id=None):
     """Receive − stamp of depth/image: driver_node in its own process (as a user runs it).
 
     depth_node and the measuring subscriber share this process; with ``separate_driver``
-    false driver_node runs here too.
+    false driver_node runs here too. ``config``: the DepthConfig whose options depth_node
+    gets; ``source`` ``bag``: driver_node replays (looped) a bag of ``bag_frames`` scans of
+    the scene recorded first — receive − stamp is then not measured (the stamps are the
+    recording's), the node part is. ``domain_id``: the private ROS domain (default: from
+    the process id).
     """
+    if source == 'bag':
+        import tempfile
+        with tempfile.TemporaryDirectory(prefix='depth_bench_') as tmp:
+            bag = record_bag(scene, distance_m, bag_frames, seed, tmp)
+            out = live_latency(scene, distance_m, seconds, rate, True, packet_time_us,
+                               config, source=bag, domain_id=domain_id)
+        out.update(latency_ms=None, latency_p95_ms=None, live_source='bag',
+                   bag_frames=int(bag_frames))
+        return out
+    bag_path = None if source == 'sim' else source
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
     from rclpy.node import Node
@@ -155,7 +189,8 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
     from evspec_driver.driver_node import DriverNode
     from evspec_driver.ros_utils import SENSOR_QOS
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    domain_id = 100 + os.getpid() % 100
+    if domain_id is None:
+        domain_id = 100 + os.getpid() % 100
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     executor = MultiThreadedExecutor(num_threads=2, context=context)
@@ -163,14 +198,15 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
     process = driver = None
     try:
         if separate_driver:
-            process = _start_driver(domain_id, scene, distance_m, rate, packet_time_us)
+            process = _start_driver(domain_id, scene, distance_m, rate, packet_time_us,
+                                    bag_path)
         else:
             driver = DriverNode(context=context, parameter_overrides=[
                 Parameter('scene', value=scene),
                 Parameter('scene_distance_m', value=distance_m),
                 Parameter('rate', value=float(rate)),
                 Parameter('packet_time_us', value=int(packet_time_us))])
-        depth = DepthNode(context=context)
+        depth = DepthNode(context=context, parameter_overrides=node_overrides(config))
         client = Node('depth_bench_client', context=context)
         nodes = [n for n in (driver, depth, client) if n is not None]
         latencies = []
@@ -197,6 +233,7 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                 percentile(latencies, 95), 'latency_samples': len(latencies),
                 'live_rate': rate, 'scans_per_s': len(latencies) / seconds,
                 'live_setup': 'driver process' if separate_driver else 'one process',
+                'live_source': 'sim',
                 'packet_time_us': int(packet_time_us),
                 'node_latency_median_ms': percentile(node_ms, 50),
                 'node_latency_p95_ms': percentile(node_ms, 95),
@@ -219,14 +256,38 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
         rclpy.try_shutdown(context=context)
 
 
-def _start_driver(domain_id, scene, distance_m, rate, packet_time_us):
-    """Start driver_node (virtual rig) as its own process on ``domain_id``, loopback only."""
+def record_bag(scene, distance_m, frames, seed, folder):
+    """Record ``frames`` scans of the virtual rig into a bag under ``folder``; its path."""
+    import contextlib
+    import io
+
+    from evspec_driver.tools import rig_sim
+    bag = os.path.join(folder, 'bag')
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = rig_sim.main(['--scene', scene, '--distance-m', str(float(distance_m)),
+                             '--frames', str(int(frames)), '--seed', str(int(seed)),
+                             '--out', os.path.join(folder, 'sim'), '--bag', bag,
+                             '--no-progress'])
+    if code:
+        raise ValueError(f'rig_sim could not record {scene} (exit {code})')
+    return bag
+
+
+def _start_driver(domain_id, scene, distance_m, rate, packet_time_us, bag_path=None):
+    """Start driver_node as its own process on ``domain_id``, loopback only.
+
+    The virtual rig, or with ``bag_path`` the bag's replay (looped, once depth_node's
+    subscription is matched).
+    """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     command = [sys.executable, '-c', 'import sys; from evspec_driver.driver_node import main; '
                'sys.exit(main())', '--ros-args', '--log-level', 'warn',
                '-p', f'scene:={scene}', '-p', f'scene_distance_m:={float(distance_m)}',
                '-p', f'rate:={float(rate)}', '-p', f'packet_time_us:={int(packet_time_us)}']
+    if bag_path is not None:
+        command += ['-p', 'backend:=bag', '-p', f'input_path:={bag_path}', '-p', 'loop:=true',
+                    '-p', 'wait_for_subscribers:=1']
     return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL)
 
 
@@ -245,8 +306,13 @@ def main(argv=None):
                        backend=estimator.backend, cpu_count=os.cpu_count(),
                        load_average=list(os.getloadavg()))
         if not args.no_latency:
+            if args.live_source == 'bag' and args.one_process:
+                raise ValueError('--live-source bag runs driver_node in its own process: '
+                                 'drop --one-process')
             payload.update(live_latency(args.scene, args.distance_m, args.latency_s, args.rate,
-                                        not args.one_process, args.packet_time_us))
+                                        not args.one_process, args.packet_time_us,
+                                        estimator.config, args.live_source,
+                                        args.bag_frames, args.seed))
     except (ValueError, OSError) as error:
         return fail('depth_bench', str(error))
     print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth+msgs '
