@@ -152,3 +152,55 @@ def test_decode_gate_flags_do_not_change_the_envelope(calib):
     assert out[True].stats['envelope_moved'] == out[False].stats['envelope_moved'] > 0
     np.testing.assert_array_equal(out[True].line_integer, out[False].line_integer)
     np.testing.assert_array_equal(out[True].depth, out[False].depth)
+
+
+def _numba_or_skip():
+    from evspec_depth.core.backend import numba_kernels
+    kernels = numba_kernels()
+    if kernels is None:
+        pytest.skip('numba not importable')
+    return kernels
+
+
+def test_same_surface_bounds_are_exact_at_both_ends():
+    """The numba shortcut's float32 bounds equal the division test of the window.
+
+    The ends pass the float64 test, the next float32 beyond either fails it.
+    """
+    k = _numba_or_skip()
+    rng = np.random.default_rng(11)
+    zis = np.concatenate([rng.uniform(0.05, 20.0, 200), 10.0 ** rng.uniform(-30, 30, 60),
+                          [1.4e-45, 3.4e38, 1.0]]).astype(np.float32)
+    for tol in (0.2, 0.05, 0.5, 0.9999, 1.0, 3.0, 1e-7, 1e-9, 0.0, -1.0, 1e30, np.nan):
+        def passes(zi, zj):
+            return zj > 0 and not abs(zi / zj - 1.0) >= tol
+        for zi32 in zis:
+            zi = float(zi32)
+            lo, hi = (np.float32(x) for x in k._same_surface_bounds(zi, tol))
+            if not passes(zi, zi):
+                assert lo > hi
+                continue
+            assert lo <= zi32 <= hi
+            assert passes(zi, float(lo)) and passes(zi, float(hi))
+            below = np.nextafter(lo, np.float32(0))
+            assert below <= 0 or not passes(zi, float(below))
+            if hi < np.finfo(np.float32).max:
+                assert not passes(zi, float(np.nextafter(hi, np.float32(np.inf))))
+            for zj in rng.uniform(float(lo), float(hi), 4).astype(np.float32):
+                if lo <= zj <= hi:
+                    assert passes(zi, float(zj))
+
+
+def test_kth_smallest_equals_the_sorted_value():
+    k = _numba_or_skip()
+    rng = np.random.default_rng(12)
+    for n in (1, 2, 3, 5, 17, 41, 121):
+        for dtype in (np.float32, np.float64):
+            for ties in (False, True):
+                values = rng.uniform(0.5, 1.5, n).astype(dtype)
+                if ties:
+                    values = np.round(values * 4) / 4
+                for rank in {0, n // 3, n // 2, n - 1}:
+                    work = values.copy()
+                    assert k._kth_smallest(work, n, rank) == np.sort(values)[rank]
+                    np.testing.assert_array_equal(np.sort(work), np.sort(values))

@@ -1025,31 +1025,125 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
 def _kth_smallest(values, n, k):
     """Return the ``k``-th smallest (0-based) of ``values[:n]`` (finite), reordered in place.
 
-    Quickselect (Hoare partition, middle pivot): the value ``np.sort(values[:n])[k]``
-    without sorting or allocating.
+    Quickselect without data-dependent branches in the partition (Lomuto with an
+    unconditional swap and a conditional increment; median-of-3 pivot; the pivot's equal
+    run split off when the rank falls there): the value ``np.sort(values[:n])[k]`` without
+    sorting or allocating. About twice as fast as a Hoare partition on the envelope's
+    windows, whose compares are unpredictable.
     """
     lo = 0
     hi = n - 1
-    while lo < hi:
-        pivot = values[(lo + hi) // 2]
+    while hi > lo:
+        x = values[lo]
+        y = values[(lo + hi) >> 1]
+        z = values[hi]
+        pivot = max(min(x, y), min(max(x, y), z))
         i = lo
-        j = hi
-        while i <= j:
-            while values[i] < pivot:
-                i += 1
-            while values[j] > pivot:
-                j -= 1
-            if i <= j:
-                values[i], values[j] = values[j], values[i]
-                i += 1
-                j -= 1
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            break
+        for j in range(lo, hi + 1):         # values[lo:i] < pivot <= values[i:j + 1]
+            t = values[j]
+            values[j] = values[i]
+            values[i] = t
+            i += t < pivot
+        if k < i:
+            hi = i - 1
+            continue
+        e = i
+        for j in range(i, hi + 1):          # values[i:e] == pivot < values[e:j + 1]
+            t = values[j]
+            values[j] = values[e]
+            values[e] = t
+            e += t == pivot
+        if k < e:
+            return pivot
+        lo = e
     return values[k]
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _same_surface(zi, zj, rel_tol):
+    """Return the envelope's same-surface test of depths ``zi``, ``zj`` [m] (finite)."""
+    return zj > 0 and not abs(zi / zj - 1.0) >= rel_tol
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _same_surface_end(zi, rel_tol, guess, end):
+    """Return the float32 farthest from ``zi`` toward ``end`` that passes the test.
+
+    The test: :func:`_same_surface` (``zi`` passes; it is monotone on each side of it).
+    ``end``: the smallest positive or the largest finite float32; ``guess``: the closed
+    form. Usually two tests next to the guess settle it; else a bisection of the
+    bracket (geometric midpoints, at least one ulp of progress per step).
+    """
+    passing = np.float32(zi)
+    if _same_surface(zi, np.float64(end), rel_tol):
+        return end
+    failing = end
+    up = end > passing
+    if (guess > passing) == up and (guess < end) == up and guess > 0:
+        if _same_surface(zi, np.float64(guess), rel_tol):
+            passing = guess
+        else:
+            failing = guess
+            near = np.nextafter(guess, passing)
+            if near == passing or _same_surface(zi, np.float64(near), rel_tol):
+                return near
+            failing = near
+        near = np.nextafter(passing, failing)
+        if near == failing or not _same_surface(zi, np.float64(near), rel_tol):
+            return passing
+        passing = near
+    while True:
+        near = np.nextafter(passing, failing)
+        if near == failing:
+            return passing
+        mid = np.float32(math.sqrt(np.float64(passing) * np.float64(failing)))
+        if not ((mid > passing) == up and (mid < failing) == up):
+            mid = near
+        if _same_surface(zi, np.float64(mid), rel_tol):
+            passing = mid
+        else:
+            failing = mid
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _same_surface_bounds(zi, rel_tol):
+    """Return float32 ``(lo, hi)``: the depths that pass the same-surface test with ``zi``.
+
+    A finite float32 depth ``zj > 0`` passes ``|zi / zj − 1| < rel_tol`` (float64) iff
+    ``lo <= zj <= hi`` (``zi``: a finite float32 value > 0). The rounded quotient,
+    difference and compare are monotone in ``zj``, so the passing depths are an interval
+    around ``zi`` (``zi`` passes; empty when ``rel_tol <= 0``); its ends are found with the
+    exact test next to the closed forms ``zi / (1 ± rel_tol)`` — a few divisions per pixel
+    instead of one per window pixel.
+    """
+    big = np.float32(3.4028234663852886e38)
+    tiny = np.nextafter(np.float32(0.0), np.float32(1.0))
+    if not _same_surface(zi, zi, rel_tol):
+        return big, tiny        # rel_tol <= 0: nothing passes (an empty interval)
+    lo = _same_surface_end(zi, rel_tol, np.float32(zi / (1.0 + rel_tol)), tiny)
+    guess = big
+    if rel_tol < 1.0:
+        guess = np.float32(min(zi / (1.0 - rel_tol), 3.4028234663852886e38))
+    hi = _same_surface_end(zi, rel_tol, guess, big)
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _float32_at_least(z):
+    """Return the smallest float32 ``f`` with ``f >= z`` (``z`` finite float64)."""
+    f = np.float32(z)
+    if np.float64(f) < z:
+        f = np.nextafter(f, np.float32(np.inf))
+    return f
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _float32_at_most(z):
+    """Return the largest float32 ``f`` with ``f <= z`` (``z`` finite float64)."""
+    f = np.float32(z)
+    if np.float64(f) > z:
+        f = np.nextafter(f, np.float32(-np.inf))
+    return f
 
 
 @_jit
@@ -1072,6 +1166,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     height, width = line.shape
     size = 2 * radius + 1
     buf = np.empty(size * size)
+    buf32 = np.empty(size * size, np.float32)
     changed = 0
     gated = gate.size > 0
     for v in range(height):
@@ -1131,32 +1226,39 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             # computed; else every candidate line
             n = 0
             maybe_below = 0     # candidates that may lie more than threshold below li
-            for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-                x0 = max(u - radius, 0)
-                x1 = min(u + radius + 1, width)
-                if monotone != 0:
-                    # branch free (wall and twig pixels mix here): store, count if kept;
-                    # no pole at z > 0, so a finite depth has a finite line. With z_thr
-                    # only the candidates that may lie below it are stored: when more
-                    # than `rank` do, the quantile is one of them, with the same rank
-                    # from its end (every candidate beyond it is stored too)
-                    for x in range(x0, x1):
+            if monotone != 0:
+                # branch free (wall and twig pixels mix here), float32 compares only: the
+                # same-surface test as exact float32 depth bounds [lo, hi]; no pole at
+                # z > 0, so a finite depth has a finite line. With z_thr only the
+                # candidates that may lie below it ([zb, zt]) are stored: when more than
+                # `rank` do, the quantile is one of them, with the same rank from its end
+                # (every candidate beyond it is stored too)
+                if not (zi < np.inf):
+                    continue    # no finite depth passes the test against an infinite one
+                lo, hi = _same_surface_bounds(zi, rel_tol)
+                zb = lo
+                zt = hi
+                if use_thr and monotone < 0:
+                    zb = max(lo, _float32_at_least(z_lo))
+                elif use_thr:
+                    zt = min(hi, _float32_at_most(z_hi))
+                for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                    for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                        zj32 = depth[y, x]
+                        decoded = line[y, x] >= 0
+                        buf32[maybe_below] = zj32
+                        n += np.int64(decoded & (zj32 >= lo) & (zj32 <= hi))
+                        maybe_below += np.int64(decoded & (zj32 >= zb) & (zj32 <= zt))
+            else:
+                for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                    for x in range(max(u - radius, 0), min(u + radius + 1, width)):
                         zj = np.float64(depth[y, x])
-                        keep = ((line[y, x] >= 0) & (zj > 0) & (zj < np.inf)
-                                & ~(abs(zi / zj - 1.0) >= rel_tol))
-                        below = keep & ((zj >= z_lo) if monotone < 0 else (zj <= z_hi))
-                        buf[maybe_below] = zj
-                        n += np.int64(keep)
-                        maybe_below += np.int64(below if use_thr else keep)
-                    continue
-                for x in range(x0, x1):
-                    zj = np.float64(depth[y, x])
-                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
-                        continue
-                    c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
-                    if math.isfinite(c):
-                        buf[n] = c
-                        n += 1
+                        if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                            continue
+                        c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
+                        if math.isfinite(c):
+                            buf[n] = c
+                            n += 1
             if n < min_count:
                 continue
             rank = int(math.floor(quantile * (n - 1)))
@@ -1164,11 +1266,11 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                 continue    # the reference (rank-th lowest line) is surely not that low
             m = maybe_below     # monotone: the stored candidates (all when not use_thr)
             if monotone < 0:        # the lowest lines at the largest depths
-                ref = _line_at_depth(_kth_smallest(buf, m, m - 1 - rank), a, b, line_centre,
-                                     line_focal, alpha, beta)
+                ref = _line_at_depth(np.float64(_kth_smallest(buf32, m, m - 1 - rank)), a, b,
+                                     line_centre, line_focal, alpha, beta)
             elif monotone > 0:
-                ref = _line_at_depth(_kth_smallest(buf, m, rank), a, b, line_centre,
-                                     line_focal, alpha, beta)
+                ref = _line_at_depth(np.float64(_kth_smallest(buf32, m, rank)), a, b,
+                                     line_centre, line_focal, alpha, beta)
             else:
                 ref = _kth_smallest(buf, n, rank)
             if li - ref > threshold:

@@ -159,6 +159,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     use_numba = resolve_backend(backend) == 'numba'
     if use_numba and monotone is None:
         monotone = line_depth_monotonicity(g)
+    if use_numba and depth.dtype != np.float32:
+        monotone = 0    # the shortcut's same-surface bounds are exact for float32 depths
     moves = np.empty((line.size, 3), np.int32) if use_numba else None   # pages on demand
     pass_gate = gate if gate is not None else _NO_GATE
     for iteration in range(int(iterations)):
