@@ -204,3 +204,30 @@ def test_kth_smallest_equals_the_sorted_value():
                     work = values.copy()
                     assert k._kth_smallest(work, n, rank) == np.sort(values)[rank]
                     np.testing.assert_array_equal(np.sort(work), np.sort(values))
+
+
+def test_envelope_region_marks_suspects_near_moves_and_pixels_next_to_one():
+    """Both ways of the next pass's region (few moves: per window; many: dilation)."""
+    k = _numba_or_skip()
+    rng = np.random.default_rng(13)
+    height, width, radius = 60, 80, 5
+    gate = (rng.random((height, width)) < 0.9).astype(np.uint8)
+    suspects = (rng.random((height, width)) < 0.2).astype(np.uint8)
+    none = np.zeros((0, 0), np.uint8)
+    for count in (1, 7, 30, 400):           # 30 × 121 > 60 × 80: the dilation
+        cells = rng.choice(height * width, count, replace=False)
+        moves = np.stack([cells // width, cells % width, np.zeros(count, np.int64)],
+                         1).astype(np.int32)
+        near = np.zeros((height, width), bool)
+        next_to = np.zeros((height, width), bool)
+        for v, u, _ in moves:
+            near[max(v - radius, 0):v + radius + 1, max(u - radius, 0):u + radius + 1] = True
+            next_to[max(v - 1, 0):v + 2, max(u - 1, 0):u + 2] = True
+        for g in (gate, none):
+            for s in (suspects, none):
+                out = np.zeros((height, width), np.uint8)
+                k.envelope_region(moves, count, radius, g, s, out)
+                want = near & (((s > 0) | next_to) if s.size else True)
+                if g.size:
+                    want &= g > 0
+                np.testing.assert_array_equal(out, want.astype(np.uint8))

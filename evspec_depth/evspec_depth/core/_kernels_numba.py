@@ -1149,7 +1149,8 @@ def _float32_at_most(z):
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves):
+                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves,
+                   suspects, clear_suspects):
     """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
 
     ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
@@ -1161,7 +1162,10 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     (one compare instead of a division) and evaluates the exact test only near it — the
     same result. ``gate`` (H, W) uint8 (size 0 = none): pixels at 0 cannot pass the
     latency-law gate (flags of :func:`decode_lines_split`) and are skipped unread.
-    Returns how many pixels moved.
+    ``suspects`` (H, W) uint8 (size 0 = none): set to 1 at the pixels this pass finds
+    suspect and, with ``clear_suspects`` (else it must be zero on entry), to 0 at the
+    others it visits (not written where skipped: :func:`envelope_region` of the next
+    pass reads it). Returns how many pixels moved.
     """
     height, width = line.shape
     size = 2 * radius + 1
@@ -1169,10 +1173,14 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     buf32 = np.empty(size * size, np.float32)
     changed = 0
     gated = gate.size > 0
+    track = suspects.size > 0
+    clear = track and clear_suspects
     for v in range(height):
         for u in range(width):
             if gated and gate[v, u] == 0:
                 continue
+            if clear:
+                suspects[v, u] = 0
             k = line[v, u]
             zi = np.float64(depth[v, u])
             if k < 0 or not (zi > 0):
@@ -1220,6 +1228,8 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                         suspect = True
             if not suspect:
                 continue
+            if track:
+                suspects[v, u] = 1
             # the window's candidates: with a monotone law the line at z_j orders like
             # z_j (distinct float32 depths are ≥ 6e-8 apart, their lines ≥ 1e-6 lines,
             # the rounding ≈ 1e-13), so the quantile's depth is selected and one line
@@ -1286,21 +1296,73 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
 
 
 @_jit
-def envelope_region(moves, count, radius, gate, out):
-    """Mark (1) the pixels within ``radius`` (Chebyshev) of the first ``count`` moves.
+def envelope_region(moves, count, radius, gate, suspects, out):
+    """Mark (1) the pixels the next envelope pass must visit after ``count`` moves.
 
-    ``moves`` (≥ count, 3) int32 ``(v, u, line)`` of :func:`envelope_lines`; ``gate``
-    (H, W) uint8 (size 0: none): only pixels with a nonzero flag are marked; ``out``
-    (H, W) uint8, zero on entry: the next envelope pass's gate.
+    Those within ``radius`` (Chebyshev) of a move; with ``suspects`` (H, W) uint8 (size
+    0: none; the suspect flags :func:`envelope_lines` left) only the suspects among them
+    and the pixels within 1 of a move: a pixel's suspect test reads only its 8-neighbours
+    and itself, so elsewhere a non-suspect stays one (and stays put). ``moves`` (≥ count,
+    3) int32 ``(v, u, line)`` of :func:`envelope_lines`; ``gate`` (H, W) uint8 (size 0:
+    none): only pixels with a nonzero flag are marked; ``out`` (H, W) uint8, zero on
+    entry: the next envelope pass's gate.
     """
     height, width = out.shape
     gated = gate.size > 0
+    track = suspects.size > 0
+    one = np.uint8(1)
+    if count * (2 * radius + 1) ** 2 <= height * width:
+        # few moves: their windows directly (branch free: suspects and others mix)
+        for i in range(count):
+            v = moves[i, 0]
+            u = moves[i, 1]
+            for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                near_row = abs(y - v) <= 1
+                for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                    visit = one
+                    if track:
+                        visit = suspects[y, x] | np.uint8(near_row & (abs(x - u) <= 1))
+                    out[y, x] |= np.uint8(gate[y, x] != 0 if gated else 1) & visit
+        return
+    # many: the moves' mask dilated by `radius` (separable running counts, O(H·W)), then
+    # the pixels next to a move
+    moved = np.zeros((height, width), np.uint8)
     for i in range(count):
-        v = moves[i, 0]
-        u = moves[i, 1]
-        for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-            for x in range(max(u - radius, 0), min(u + radius + 1, width)):
-                out[y, x] = gate[y, x] if gated else 1
+        moved[moves[i, 0], moves[i, 1]] = 1
+    near_row = np.zeros((height, width), np.uint8)
+    for y in range(height):
+        run = 0
+        for x in range(min(radius, width)):
+            run += moved[y, x]
+        for x in range(width):
+            if x + radius < width:
+                run += moved[y, x + radius]
+            if x - radius - 1 >= 0:
+                run -= moved[y, x - radius - 1]
+            near_row[y, x] = run > 0
+    column = np.zeros(width, np.int32)
+    for y in range(min(radius, height)):
+        for x in range(width):
+            column[x] += near_row[y, x]
+    for y in range(height):
+        if y + radius < height:
+            for x in range(width):
+                column[x] += near_row[y + radius, x]
+        if y - radius - 1 >= 0:
+            for x in range(width):
+                column[x] -= near_row[y - radius - 1, x]
+        for x in range(width):
+            visit = np.uint8(column[x] > 0)
+            if track:
+                visit &= suspects[y, x]
+            out[y, x] = visit & np.uint8(gate[y, x] != 0 if gated else 1)
+    if track:
+        for i in range(count):
+            v = moves[i, 0]
+            u = moves[i, 1]
+            for y in range(max(v - 1, 0), min(v + 2, height)):
+                for x in range(max(u - 1, 0), min(u + 2, width)):
+                    out[y, x] = gate[y, x] != 0 if gated else 1
 
 
 @_jit

@@ -28,7 +28,8 @@ Cost: the window is visited only for *suspect* pixels — some 8-neighbour on th
 surface says a line more than ``threshold`` below; smooth surfaces decoded right have none.
 After the first pass (numba path) only pixels within ``radius`` of a pixel that moved are
 visited: every other pixel reads exactly what it read before, so its answer (stay) is
-the same.
+the same. Of those, only the previous pass's suspects and the pixels next to a move: the
+suspect test reads the 8-neighbours only, so any other pixel is still no suspect.
 """
 
 import numpy as np
@@ -163,6 +164,10 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         monotone = 0    # the shortcut's same-surface bounds are exact for float32 depths
     moves = np.empty((line.size, 3), np.int32) if use_numba else None   # pages on demand
     pass_gate = gate if gate is not None else _NO_GATE
+    # numba: each pass's suspect flags, so that the next visits only what can change
+    suspects = np.zeros(line.shape, np.uint8) if use_numba and int(iterations) > 1 \
+        else _NO_GATE
+    last = int(iterations) - 1
     for iteration in range(int(iterations)):
         if use_numba:
             changed = int(numba_kernels().envelope_lines(
@@ -170,7 +175,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                int(monotone), pass_gate, moves))
+                int(monotone), pass_gate, moves,
+                suspects if iteration < last else _NO_GATE, iteration > 0))
             if not changed:
                 break
             v, u, new_line = moves[:changed].T
@@ -190,9 +196,10 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         total += changed
         if use_numba and iteration + 1 < int(iterations):
             # the next pass visits only what a move can change: the pixels within radius
-            # of one (and, with the decode's flags, not surely refused)
+            # of one that were suspects or are next to it (and, with the decode's flags,
+            # not surely refused)
             pass_gate = np.zeros(line.shape, np.uint8)
             numba_kernels().envelope_region(moves, changed, max(int(radius), 1),
                                             gate if gate is not None else _NO_GATE,
-                                            pass_gate)
+                                            suspects, pass_gate)
     return total
