@@ -756,26 +756,11 @@ def _pair_close(a, b, jump):
     return np.int32((a >= 0) & (b >= 0) & (d <= jump) & (d >= -jump))
 
 
-@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
-def _support_at(line, v, u, k, jump):
-    """8-neighbours of (v, u) whose integer line is within ``jump`` of ``k``."""
-    height, width = line.shape
-    c = 0
-    for vv in range(max(v - 1, 0), min(v + 2, height)):
-        for uu in range(max(u - 1, 0), min(u + 2, width)):
-            if vv == v and uu == u:
-                continue
-            d = line[vv, uu] - k
-            if line[vv, uu] >= 0 and d <= jump and d >= -jump:
-                c += 1
-    return c
-
-
 @_jit
 def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_centre,
                   line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
                   plane_offset, steps, min_depth, max_depth, run_start, window_sum,
-                  off_mask, flagged, fit_row, support_row, out_line, out_depth):
+                  off_mask, flagged, fit_row, support_row, out_line, out_depth, support):
     """Sub-line fit, support filter and triangulation in one row-major pass.
 
     The same results as :func:`refine_columns` → :func:`support_count` → :func:`finalize`.
@@ -790,7 +775,8 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
 
     Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int32,
     ``off_mask`` (H, W) uint8 (zero on entry and on return), ``flagged`` (H·W, 2) int32,
-    ``fit_row`` (W,) float64, ``support_row`` (W,) int32. Outputs
+    ``fit_row`` (W,) float64, ``support_row`` (W,) int32, ``support`` (H, W) uint8 (the
+    rows' support counts, read back by the refit instead of counting again). Outputs
     ``out_line`` / ``out_depth`` (H, W)
     float32, NaN = none. Returns ``(rejected by support, valid pixels, off pixels)``.
     """
@@ -921,6 +907,8 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         if not use_support:
             for u in range(width):
                 support_row[u] = 8
+        for u in range(width):
+            support[v, u] = support_row[u]
         row_rejected = 0
         row_valid = 0
         if analytic:
@@ -1003,7 +991,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
             f = mk + slope * ((v - s) - mv)
         ln = np.float64(np.float32(f)) if f == f else np.float64(k)
         was = out_depth[v, u] == out_depth[v, u]
-        keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
+        keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0 here
         z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
                               ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
                               steps, lines_max)

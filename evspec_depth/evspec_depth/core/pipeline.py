@@ -219,6 +219,7 @@ class DepthEstimator:
                 'off_pixels': np.empty((height * width, 2), np.int32),
                 'fit_row': np.empty(width, np.float64),
                 'support_row': np.empty(width, np.int32),
+                'support': np.empty((height, width), np.uint8),
                 'gate': np.empty((height, width), np.uint8),
             }
         return self._scratch
@@ -495,7 +496,7 @@ class DepthEstimator:
             g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a, g.ray_b, g.ray_x, g.ray_y,
             g.plane_normal, g.plane_offset, g.plane_table_steps, c.min_depth_m,
             c.max_depth_m, b['run_start'], b['window_sum'], b['off_mask'], b['off_pixels'],
-            b['fit_row'], b['support_row'], out_line, out_depth)
+            b['fit_row'], b['support_row'], out_line, out_depth, b['support'])
         return out_line, out_depth, int(rejected), int(valid)
 
     def finalize(self, line_int, fit, min_support):
