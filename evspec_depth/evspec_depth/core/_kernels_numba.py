@@ -1284,6 +1284,28 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
 
 
 @_jit
+def envelope_apply(moves, count, line, depth, gate, ray_a, ray_b, line_centre, line_focal,
+                   alpha, beta):
+    """Apply the first ``count`` moves of :func:`envelope_lines` in place.
+
+    ``line`` (H, W) int32 takes the new line, ``depth`` (H, W) float32 its depth (the
+    arithmetic of ``lines._line_depth_numpy``: NaN unless finite and > 0), ``gate`` (H, W)
+    uint8 (size 0: none) 1 — the next pass examines the pixel exactly.
+    """
+    gated = gate.size > 0
+    for i in range(count):
+        v = moves[i, 0]
+        u = moves[i, 1]
+        k = moves[i, 2]
+        line[v, u] = k
+        b = (np.float64(k) - line_centre) / line_focal
+        z = (alpha + beta * b) / (np.float64(ray_a[v, u]) + np.float64(ray_b[v, u]) * b)
+        depth[v, u] = z if (math.isfinite(z) and z > 0) else np.nan
+        if gated:
+            gate[v, u] = 1
+
+
+@_jit
 def envelope_region(moves, count, radius, gate, suspects, out):
     """Mark (1) the pixels the next envelope pass must visit after ``count`` moves.
 

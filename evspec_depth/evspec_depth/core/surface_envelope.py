@@ -179,7 +179,10 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 suspects if iteration < last else _NO_GATE, iteration > 0))
             if not changed:
                 break
-            v, u, new_line = moves[:changed].T
+            numba_kernels().envelope_apply(moves, changed, line, depth,
+                                           gate if gate is not None else _NO_GATE, g.ray_a,
+                                           g.ray_b, g.line_centre, g.line_focal,
+                                           g.coef_alpha, g.coef_beta)
         else:
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
                                                 float(quantile), float(threshold),
@@ -189,10 +192,10 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 break
             v, u = np.nonzero(new != line)
             new_line = new[v, u]
-        line[v, u] = new_line
-        depth[v, u] = _line_depth_numpy(new_line, g, (v, u))
-        if gate is not None:
-            gate[v, u] = 1          # re-examined exactly in the next pass
+            line[v, u] = new_line
+            depth[v, u] = _line_depth_numpy(new_line, g, (v, u))
+            if gate is not None:
+                gate[v, u] = 1      # re-examined exactly in a next pass
         total += changed
         if use_numba and iteration + 1 < int(iterations):
             # the next pass visits only what a move can change: the pixels within radius
