@@ -1196,6 +1196,21 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             use_thr = z_thr > 0.0 and math.isfinite(z_thr)
             z_lo = z_thr * (1.0 - 1e-6)
             z_hi = z_thr * (1.0 + 1e-6)
+            if use_thr and 0 < v < height - 1 and 0 < u < width - 1:
+                # branch free: a suspect needs a neighbour beyond z_thr (the test below
+                # skips the others); most pixels have none
+                if monotone < 0:
+                    beyond = ((depth[v - 1, u - 1] >= z_lo) | (depth[v - 1, u] >= z_lo)
+                              | (depth[v - 1, u + 1] >= z_lo) | (depth[v, u - 1] >= z_lo)
+                              | (depth[v, u + 1] >= z_lo) | (depth[v + 1, u - 1] >= z_lo)
+                              | (depth[v + 1, u] >= z_lo) | (depth[v + 1, u + 1] >= z_lo))
+                else:
+                    beyond = ((depth[v - 1, u - 1] <= z_hi) | (depth[v - 1, u] <= z_hi)
+                              | (depth[v - 1, u + 1] <= z_hi) | (depth[v, u - 1] <= z_hi)
+                              | (depth[v, u + 1] <= z_hi) | (depth[v + 1, u - 1] <= z_hi)
+                              | (depth[v + 1, u] <= z_hi) | (depth[v + 1, u + 1] <= z_hi))
+                if not beyond:
+                    continue
             suspect = False
             for dv in range(-1, 2):
                 y = v + dv
