@@ -756,26 +756,11 @@ def _pair_close(a, b, jump):
     return np.int32((a >= 0) & (b >= 0) & (d <= jump) & (d >= -jump))
 
 
-@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
-def _support_at(line, v, u, k, jump):
-    """8-neighbours of (v, u) whose integer line is within ``jump`` of ``k``."""
-    height, width = line.shape
-    c = 0
-    for vv in range(max(v - 1, 0), min(v + 2, height)):
-        for uu in range(max(u - 1, 0), min(u + 2, width)):
-            if vv == v and uu == u:
-                continue
-            d = line[vv, uu] - k
-            if line[vv, uu] >= 0 and d <= jump and d >= -jump:
-                c += 1
-    return c
-
-
 @_jit
 def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_centre,
                   line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
                   plane_offset, steps, min_depth, max_depth, run_start, window_sum,
-                  off_mask, flagged, fit_row, support_row, out_line, out_depth):
+                  off_mask, flagged, fit_row, support_row, out_line, out_depth, support):
     """Sub-line fit, support filter and triangulation in one row-major pass.
 
     The same results as :func:`refine_columns` → :func:`support_count` → :func:`finalize`.
@@ -790,7 +775,8 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
 
     Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int32,
     ``off_mask`` (H, W) uint8 (zero on entry and on return), ``flagged`` (H·W, 2) int32,
-    ``fit_row`` (W,) float64, ``support_row`` (W,) int32. Outputs
+    ``fit_row`` (W,) float64, ``support_row`` (W,) int32, ``support`` (H, W) uint8 (the
+    rows' support counts, read back by the refit instead of counting again). Outputs
     ``out_line`` / ``out_depth`` (H, W)
     float32, NaN = none. Returns ``(rejected by support, valid pixels, off pixels)``.
     """
@@ -921,6 +907,8 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         if not use_support:
             for u in range(width):
                 support_row[u] = 8
+        for u in range(width):
+            support[v, u] = support_row[u]
         row_rejected = 0
         row_valid = 0
         if analytic:
@@ -1003,7 +991,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
             f = mk + slope * ((v - s) - mv)
         ln = np.float64(np.float32(f)) if f == f else np.float64(k)
         was = out_depth[v, u] == out_depth[v, u]
-        keep = not (min_support > 0 and _support_at(line, v, u, k, jump) < min_support)
+        keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0 here
         z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
                               ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
                               steps, lines_max)
@@ -1025,37 +1013,132 @@ def _line_at_depth(z, ray_a, ray_b, line_centre, line_focal, alpha, beta):
 def _kth_smallest(values, n, k):
     """Return the ``k``-th smallest (0-based) of ``values[:n]`` (finite), reordered in place.
 
-    Quickselect (Hoare partition, middle pivot): the value ``np.sort(values[:n])[k]``
-    without sorting or allocating.
+    Quickselect without data-dependent branches in the partition (Lomuto with an
+    unconditional swap and a conditional increment; median-of-3 pivot; the pivot's equal
+    run split off when the rank falls there): the value ``np.sort(values[:n])[k]`` without
+    sorting or allocating. About twice as fast as a Hoare partition on the envelope's
+    windows, whose compares are unpredictable.
     """
     lo = 0
     hi = n - 1
-    while lo < hi:
-        pivot = values[(lo + hi) // 2]
+    while hi > lo:
+        x = values[lo]
+        y = values[(lo + hi) >> 1]
+        z = values[hi]
+        pivot = max(min(x, y), min(max(x, y), z))
         i = lo
-        j = hi
-        while i <= j:
-            while values[i] < pivot:
-                i += 1
-            while values[j] > pivot:
-                j -= 1
-            if i <= j:
-                values[i], values[j] = values[j], values[i]
-                i += 1
-                j -= 1
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            break
+        for j in range(lo, hi + 1):         # values[lo:i] < pivot <= values[i:j + 1]
+            t = values[j]
+            values[j] = values[i]
+            values[i] = t
+            i += t < pivot
+        if k < i:
+            hi = i - 1
+            continue
+        e = i
+        for j in range(i, hi + 1):          # values[i:e] == pivot < values[e:j + 1]
+            t = values[j]
+            values[j] = values[e]
+            values[e] = t
+            e += t == pivot
+        if k < e:
+            return pivot
+        lo = e
     return values[k]
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _same_surface(zi, zj, rel_tol):
+    """Return the envelope's same-surface test of depths ``zi``, ``zj`` [m] (finite)."""
+    return zj > 0 and not abs(zi / zj - 1.0) >= rel_tol
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _same_surface_end(zi, rel_tol, guess, end):
+    """Return the float32 farthest from ``zi`` toward ``end`` that passes the test.
+
+    The test: :func:`_same_surface` (``zi`` passes; it is monotone on each side of it).
+    ``end``: the smallest positive or the largest finite float32; ``guess``: the closed
+    form. Usually two tests next to the guess settle it; else a bisection of the
+    bracket (geometric midpoints, at least one ulp of progress per step).
+    """
+    passing = np.float32(zi)
+    if _same_surface(zi, np.float64(end), rel_tol):
+        return end
+    failing = end
+    up = end > passing
+    if (guess > passing) == up and (guess < end) == up and guess > 0:
+        if _same_surface(zi, np.float64(guess), rel_tol):
+            passing = guess
+        else:
+            failing = guess
+            near = np.nextafter(guess, passing)
+            if near == passing or _same_surface(zi, np.float64(near), rel_tol):
+                return near
+            failing = near
+        near = np.nextafter(passing, failing)
+        if near == failing or not _same_surface(zi, np.float64(near), rel_tol):
+            return passing
+        passing = near
+    while True:
+        near = np.nextafter(passing, failing)
+        if near == failing:
+            return passing
+        mid = np.float32(math.sqrt(np.float64(passing) * np.float64(failing)))
+        if not ((mid > passing) == up and (mid < failing) == up):
+            mid = near
+        if _same_surface(zi, np.float64(mid), rel_tol):
+            passing = mid
+        else:
+            failing = mid
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _same_surface_bounds(zi, rel_tol):
+    """Return float32 ``(lo, hi)``: the depths that pass the same-surface test with ``zi``.
+
+    A finite float32 depth ``zj > 0`` passes ``|zi / zj − 1| < rel_tol`` (float64) iff
+    ``lo <= zj <= hi`` (``zi``: a finite float32 value > 0). The rounded quotient,
+    difference and compare are monotone in ``zj``, so the passing depths are an interval
+    around ``zi`` (``zi`` passes; empty when ``rel_tol <= 0``); its ends are found with the
+    exact test next to the closed forms ``zi / (1 ± rel_tol)`` — a few divisions per pixel
+    instead of one per window pixel.
+    """
+    big = np.float32(3.4028234663852886e38)
+    tiny = np.nextafter(np.float32(0.0), np.float32(1.0))
+    if not _same_surface(zi, zi, rel_tol):
+        return big, tiny        # rel_tol <= 0: nothing passes (an empty interval)
+    lo = _same_surface_end(zi, rel_tol, np.float32(zi / (1.0 + rel_tol)), tiny)
+    guess = big
+    if rel_tol < 1.0:
+        guess = np.float32(min(zi / (1.0 - rel_tol), 3.4028234663852886e38))
+    hi = _same_surface_end(zi, rel_tol, guess, big)
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _float32_at_least(z):
+    """Return the smallest float32 ``f`` with ``f >= z`` (``z`` finite float64)."""
+    f = np.float32(z)
+    if np.float64(f) < z:
+        f = np.nextafter(f, np.float32(np.inf))
+    return f
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _float32_at_most(z):
+    """Return the largest float32 ``f`` with ``f <= z`` (``z`` finite float64)."""
+    f = np.float32(z)
+    if np.float64(f) > z:
+        f = np.nextafter(f, np.float32(-np.inf))
+    return f
 
 
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves):
+                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves,
+                   suspects, clear_suspects):
     """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
 
     ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
@@ -1067,17 +1150,25 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     (one compare instead of a division) and evaluates the exact test only near it — the
     same result. ``gate`` (H, W) uint8 (size 0 = none): pixels at 0 cannot pass the
     latency-law gate (flags of :func:`decode_lines_split`) and are skipped unread.
-    Returns how many pixels moved.
+    ``suspects`` (H, W) uint8 (size 0 = none): set to 1 at the pixels this pass finds
+    suspect and, with ``clear_suspects`` (else it must be zero on entry), to 0 at the
+    others it visits (not written where skipped: :func:`envelope_region` of the next
+    pass reads it). Returns how many pixels moved.
     """
     height, width = line.shape
     size = 2 * radius + 1
     buf = np.empty(size * size)
+    buf32 = np.empty(size * size, np.float32)
     changed = 0
     gated = gate.size > 0
+    track = suspects.size > 0
+    clear = track and clear_suspects
     for v in range(height):
         for u in range(width):
             if gated and gate[v, u] == 0:
                 continue
+            if clear:
+                suspects[v, u] = 0
             k = line[v, u]
             zi = np.float64(depth[v, u])
             if k < 0 or not (zi > 0):
@@ -1105,6 +1196,21 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             use_thr = z_thr > 0.0 and math.isfinite(z_thr)
             z_lo = z_thr * (1.0 - 1e-6)
             z_hi = z_thr * (1.0 + 1e-6)
+            if use_thr and 0 < v < height - 1 and 0 < u < width - 1:
+                # branch free: a suspect needs a neighbour beyond z_thr (the test below
+                # skips the others); most pixels have none
+                if monotone < 0:
+                    beyond = ((depth[v - 1, u - 1] >= z_lo) | (depth[v - 1, u] >= z_lo)
+                              | (depth[v - 1, u + 1] >= z_lo) | (depth[v, u - 1] >= z_lo)
+                              | (depth[v, u + 1] >= z_lo) | (depth[v + 1, u - 1] >= z_lo)
+                              | (depth[v + 1, u] >= z_lo) | (depth[v + 1, u + 1] >= z_lo))
+                else:
+                    beyond = ((depth[v - 1, u - 1] <= z_hi) | (depth[v - 1, u] <= z_hi)
+                              | (depth[v - 1, u + 1] <= z_hi) | (depth[v, u - 1] <= z_hi)
+                              | (depth[v, u + 1] <= z_hi) | (depth[v + 1, u - 1] <= z_hi)
+                              | (depth[v + 1, u] <= z_hi) | (depth[v + 1, u + 1] <= z_hi))
+                if not beyond:
+                    continue
             suspect = False
             for dv in range(-1, 2):
                 y = v + dv
@@ -1125,38 +1231,47 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                         suspect = True
             if not suspect:
                 continue
+            if track:
+                suspects[v, u] = 1
             # the window's candidates: with a monotone law the line at z_j orders like
             # z_j (distinct float32 depths are ≥ 6e-8 apart, their lines ≥ 1e-6 lines,
             # the rounding ≈ 1e-13), so the quantile's depth is selected and one line
             # computed; else every candidate line
             n = 0
             maybe_below = 0     # candidates that may lie more than threshold below li
-            for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-                x0 = max(u - radius, 0)
-                x1 = min(u + radius + 1, width)
-                if monotone != 0:
-                    # branch free (wall and twig pixels mix here): store, count if kept;
-                    # no pole at z > 0, so a finite depth has a finite line. With z_thr
-                    # only the candidates that may lie below it are stored: when more
-                    # than `rank` do, the quantile is one of them, with the same rank
-                    # from its end (every candidate beyond it is stored too)
-                    for x in range(x0, x1):
+            if monotone != 0:
+                # branch free (wall and twig pixels mix here), float32 compares only: the
+                # same-surface test as exact float32 depth bounds [lo, hi]; no pole at
+                # z > 0, so a finite depth has a finite line. With z_thr only the
+                # candidates that may lie below it ([zb, zt]) are stored: when more than
+                # `rank` do, the quantile is one of them, with the same rank from its end
+                # (every candidate beyond it is stored too)
+                if not (zi < np.inf):
+                    continue    # no finite depth passes the test against an infinite one
+                lo, hi = _same_surface_bounds(zi, rel_tol)
+                zb = lo
+                zt = hi
+                if use_thr and monotone < 0:
+                    zb = max(lo, _float32_at_least(z_lo))
+                elif use_thr:
+                    zt = min(hi, _float32_at_most(z_hi))
+                for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                    for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                        zj32 = depth[y, x]
+                        decoded = line[y, x] >= 0
+                        buf32[maybe_below] = zj32
+                        n += np.int64(decoded & (zj32 >= lo) & (zj32 <= hi))
+                        maybe_below += np.int64(decoded & (zj32 >= zb) & (zj32 <= zt))
+            else:
+                for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                    for x in range(max(u - radius, 0), min(u + radius + 1, width)):
                         zj = np.float64(depth[y, x])
-                        keep = ((line[y, x] >= 0) & (zj > 0) & (zj < np.inf)
-                                & ~(abs(zi / zj - 1.0) >= rel_tol))
-                        below = keep & ((zj >= z_lo) if monotone < 0 else (zj <= z_hi))
-                        buf[maybe_below] = zj
-                        n += np.int64(keep)
-                        maybe_below += np.int64(below if use_thr else keep)
-                    continue
-                for x in range(x0, x1):
-                    zj = np.float64(depth[y, x])
-                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
-                        continue
-                    c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
-                    if math.isfinite(c):
-                        buf[n] = c
-                        n += 1
+                        if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                            continue
+                        c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
+                        if math.isfinite(c):
+                            buf[n] = c
+                            n += 1
             if n < min_count:
                 continue
             rank = int(math.floor(quantile * (n - 1)))
@@ -1164,11 +1279,11 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                 continue    # the reference (rank-th lowest line) is surely not that low
             m = maybe_below     # monotone: the stored candidates (all when not use_thr)
             if monotone < 0:        # the lowest lines at the largest depths
-                ref = _line_at_depth(_kth_smallest(buf, m, m - 1 - rank), a, b, line_centre,
-                                     line_focal, alpha, beta)
+                ref = _line_at_depth(np.float64(_kth_smallest(buf32, m, m - 1 - rank)), a, b,
+                                     line_centre, line_focal, alpha, beta)
             elif monotone > 0:
-                ref = _line_at_depth(_kth_smallest(buf, m, rank), a, b, line_centre,
-                                     line_focal, alpha, beta)
+                ref = _line_at_depth(np.float64(_kth_smallest(buf32, m, rank)), a, b,
+                                     line_centre, line_focal, alpha, beta)
             else:
                 ref = _kth_smallest(buf, n, rank)
             if li - ref > threshold:
@@ -1184,21 +1299,95 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
 
 
 @_jit
-def envelope_region(moves, count, radius, gate, out):
-    """Mark (1) the pixels within ``radius`` (Chebyshev) of the first ``count`` moves.
+def envelope_apply(moves, count, line, depth, gate, ray_a, ray_b, line_centre, line_focal,
+                   alpha, beta):
+    """Apply the first ``count`` moves of :func:`envelope_lines` in place.
 
-    ``moves`` (≥ count, 3) int32 ``(v, u, line)`` of :func:`envelope_lines`; ``gate``
-    (H, W) uint8 (size 0: none): only pixels with a nonzero flag are marked; ``out``
-    (H, W) uint8, zero on entry: the next envelope pass's gate.
+    ``line`` (H, W) int32 takes the new line, ``depth`` (H, W) float32 its depth (the
+    arithmetic of ``lines._line_depth_numpy``: NaN unless finite and > 0), ``gate`` (H, W)
+    uint8 (size 0: none) 1 — the next pass examines the pixel exactly.
     """
-    height, width = out.shape
     gated = gate.size > 0
     for i in range(count):
         v = moves[i, 0]
         u = moves[i, 1]
-        for y in range(max(v - radius, 0), min(v + radius + 1, height)):
-            for x in range(max(u - radius, 0), min(u + radius + 1, width)):
-                out[y, x] = gate[y, x] if gated else 1
+        k = moves[i, 2]
+        line[v, u] = k
+        b = (np.float64(k) - line_centre) / line_focal
+        z = (alpha + beta * b) / (np.float64(ray_a[v, u]) + np.float64(ray_b[v, u]) * b)
+        depth[v, u] = z if (math.isfinite(z) and z > 0) else np.nan
+        if gated:
+            gate[v, u] = 1
+
+
+@_jit
+def envelope_region(moves, count, radius, gate, suspects, out):
+    """Mark (1) the pixels the next envelope pass must visit after ``count`` moves.
+
+    Those within ``radius`` (Chebyshev) of a move; with ``suspects`` (H, W) uint8 (size
+    0: none; the suspect flags :func:`envelope_lines` left) only the suspects among them
+    and the pixels within 1 of a move: a pixel's suspect test reads only its 8-neighbours
+    and itself, so elsewhere a non-suspect stays one (and stays put). ``moves`` (≥ count,
+    3) int32 ``(v, u, line)`` of :func:`envelope_lines`; ``gate`` (H, W) uint8 (size 0:
+    none): only pixels with a nonzero flag are marked; ``out`` (H, W) uint8, zero on
+    entry: the next envelope pass's gate.
+    """
+    height, width = out.shape
+    gated = gate.size > 0
+    track = suspects.size > 0
+    one = np.uint8(1)
+    if count * (2 * radius + 1) ** 2 <= height * width:
+        # few moves: their windows directly (branch free: suspects and others mix)
+        for i in range(count):
+            v = moves[i, 0]
+            u = moves[i, 1]
+            for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+                near_row = abs(y - v) <= 1
+                for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                    visit = one
+                    if track:
+                        visit = suspects[y, x] | np.uint8(near_row & (abs(x - u) <= 1))
+                    out[y, x] |= np.uint8(gate[y, x] != 0 if gated else 1) & visit
+        return
+    # many: the moves' mask dilated by `radius` (separable running counts, O(H·W)), then
+    # the pixels next to a move
+    moved = np.zeros((height, width), np.uint8)
+    for i in range(count):
+        moved[moves[i, 0], moves[i, 1]] = 1
+    near_row = np.zeros((height, width), np.uint8)
+    for y in range(height):
+        run = 0
+        for x in range(min(radius, width)):
+            run += moved[y, x]
+        for x in range(width):
+            if x + radius < width:
+                run += moved[y, x + radius]
+            if x - radius - 1 >= 0:
+                run -= moved[y, x - radius - 1]
+            near_row[y, x] = run > 0
+    column = np.zeros(width, np.int32)
+    for y in range(min(radius, height)):
+        for x in range(width):
+            column[x] += near_row[y, x]
+    for y in range(height):
+        if y + radius < height:
+            for x in range(width):
+                column[x] += near_row[y + radius, x]
+        if y - radius - 1 >= 0:
+            for x in range(width):
+                column[x] -= near_row[y - radius - 1, x]
+        for x in range(width):
+            visit = np.uint8(column[x] > 0)
+            if track:
+                visit &= suspects[y, x]
+            out[y, x] = visit & np.uint8(gate[y, x] != 0 if gated else 1)
+    if track:
+        for i in range(count):
+            v = moves[i, 0]
+            u = moves[i, 1]
+            for y in range(max(v - 1, 0), min(v + 2, height)):
+                for x in range(max(u - 1, 0), min(u + 2, width)):
+                    out[y, x] = gate[y, x] != 0 if gated else 1
 
 
 @_jit
