@@ -55,6 +55,7 @@ LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
 THROTTLE_S = 5.0
 INTAKE_PACKETS = 4000             # 4 s of 1 ms packets
+INTAKE_EVENTS = 16_000_000        # decoded events waiting (≈ 0.8 s at 20 Mev/s, 208 MB)
 SKIP_BACKLOG_PACKETS = 12         # a scan with this much newer data waiting is skipped
 
 
@@ -108,7 +109,8 @@ class DepthNode(Node):
         self.counters = collections.Counter()
         self._stream_lock = threading.Lock()
         self._queue = collections.deque()     # completed scans (worker thread only)
-        self._intake = collections.deque()    # validated packets from the callback
+        self._intake = collections.deque()    # decoded packets from the callback
+        self._intake_events = 0
         self._queue_ready = threading.Condition()
         self._stop = threading.Event()
         self._pending_config = None
@@ -286,23 +288,32 @@ class DepthNode(Node):
         now_ns = self.get_clock().now().nanoseconds
         jumped = self._last_clock_ns is not None and now_ns < self._last_clock_ns - CLOCK_JUMP_NS
         self._last_clock_ns = now_ns
-        with self._queue_ready:
-            if len(self._intake) >= INTAKE_PACKETS:
-                self._intake.popleft()
-                self.counters['dropped_packets'] += 1
-            self._intake.append((words, msg.encoding, msg.header, received, jumped))
-            self._queue_ready.notify()
-
-    def _ingest(self, words, encoding, header, received, jumped):
-        """Decode one queued packet and cut scans (worker thread)."""
         if jumped:
-            self._reset('node time jumped back (bag loop?)')
+            # the decoder lives on this (executor) thread; the worker resets the scans
+            self.decoder.reset()
+            self._last_seq = int(msg.seq)
+        # decode here, not on the worker: the numba decoder releases the GIL, so packets
+        # are decoded on one core while the worker computes depth on the other
         try:
-            events, triggers = self.decoder.decode(words.view('u1'), encoding)
+            events, triggers = self.decoder.decode(words.view('u1'), msg.encoding)
         except PacketError as error:
             self.counters['bad_packets'] += 1
             self._warn('bad_packet', f'dropped an event packet: {error}')
             return
+        with self._queue_ready:
+            while self._intake and (len(self._intake) >= INTAKE_PACKETS
+                                    or self._intake_events + events.size > INTAKE_EVENTS):
+                dropped = self._intake.popleft()
+                self._intake_events -= dropped[0].size
+                self.counters['dropped_packets'] += 1
+            self._intake.append((events, triggers, msg.header, received, jumped))
+            self._intake_events += events.size
+            self._queue_ready.notify()
+
+    def _ingest(self, events, triggers, header, received, jumped):
+        """Cut one decoded packet's events into scans (worker thread)."""
+        if jumped:
+            self._reset('node time jumped back (bag loop?)')
         with self._stream_lock:
             scans, reset = self.stream.push(events, triggers, _Token(header, received))
             if self.node_config.skip_when_behind and \
@@ -320,10 +331,9 @@ class DepthNode(Node):
     _last_seq = None
 
     def _reset(self, why):
+        """Drop the scan state (worker thread; the callback reset the decoder already)."""
         with self._stream_lock:
             self.stream.assembler.reset()
-        self.decoder.reset()
-        self._last_seq = None
         self.counters['resets'] += 1
         self.get_logger().warning(f'{why}: scan state reset')
 
@@ -370,7 +380,10 @@ class DepthNode(Node):
                     self._queue_ready.wait(0.1)
                 if self._stop.is_set():
                     return
-                packet = self._intake.popleft() if self._intake and not self._queue else None
+                packet = None
+                if self._intake and not self._queue:
+                    packet = self._intake.popleft()
+                    self._intake_events -= packet[0].size
             try:
                 if packet is not None:
                     self._ingest(*packet)

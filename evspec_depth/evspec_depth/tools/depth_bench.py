@@ -66,6 +66,10 @@ def build_parser():
                              'a bag of the same scene recorded first (bag: no simulation '
                              'cost on the machine; header stamps are the recording\'s, so '
                              'only the node part is measured)')
+    parser.add_argument('--executor', choices=('single', 'events'), default='single',
+                        help="live part: depth_node's executor (single = ros2 run's "
+                             "SingleThreadedExecutor; events = rclpy's experimental "
+                             'EventsExecutor)')
     parser.add_argument('--bag-frames', type=int, default=60,
                         help='live part with --live-source bag: scans recorded (looped)')
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
@@ -159,7 +163,7 @@ def node_overrides(config):
 
 def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                  packet_time_us=1000, config=None, source='sim', bag_frames=60, seed=0,
-                 domain_id=None):
+                 domain_id=None, executor='single'):
     """Receive − stamp of depth/image: driver_node in its own process (as a user runs it).
 
     depth_node and the measuring subscriber share this process; with ``separate_driver``
@@ -167,20 +171,23 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
     gets; ``source`` ``bag``: driver_node replays (looped) a bag of ``bag_frames`` scans of
     the scene recorded first — receive − stamp is then not measured (the stamps are the
     recording's), the node part is. ``domain_id``: the private ROS domain (default: from
-    the process id).
+    the process id); ``executor``: what depth_node spins on (``single``, as ``ros2 run``
+    does; ``events``: rclpy's experimental EventsExecutor).
     """
     if source == 'bag':
         import tempfile
         with tempfile.TemporaryDirectory(prefix='depth_bench_') as tmp:
             bag = record_bag(scene, distance_m, bag_frames, seed, tmp)
             out = live_latency(scene, distance_m, seconds, rate, True, packet_time_us,
-                               config, source=bag, domain_id=domain_id)
+                               config, source=bag, domain_id=domain_id, executor=executor)
         out.update(latency_ms=None, latency_p95_ms=None, live_source='bag',
                    bag_frames=int(bag_frames))
         return out
     bag_path = None if source == 'sim' else source
+    import threading
+
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import Image
@@ -193,9 +200,15 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
         domain_id = 100 + os.getpid() % 100
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
-    executor = MultiThreadedExecutor(num_threads=2, context=context)
+    # depth_node on its own executor thread, as `ros2 run` spins it (ros_utils.run_node: a
+    # SingleThreadedExecutor; EventsExecutor with executor='events'); the measuring client
+    # on another, so its image callbacks do not queue behind the node's packets
+    node_executor = _node_executor(executor, context)
+    client_executor = SingleThreadedExecutor(context=context)
     nodes = []
     process = driver = None
+    spinning = threading.Event()
+    spinner = None
     try:
         if separate_driver:
             process = _start_driver(domain_id, scene, distance_m, rate, packet_time_us,
@@ -208,7 +221,7 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                 Parameter('packet_time_us', value=int(packet_time_us))])
         depth = DepthNode(context=context, parameter_overrides=node_overrides(config))
         client = Node('depth_bench_client', context=context)
-        nodes = [n for n in (driver, depth, client) if n is not None]
+        nodes = [n for n in (driver, depth) if n is not None]
         latencies = []
 
         def on_image(msg):
@@ -218,11 +231,20 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
 
         client.create_subscription(Image, 'depth/image', on_image, SENSOR_QOS)
         for node in nodes:
-            executor.add_node(node)
+            node_executor.add_node(node)
+        client_executor.add_node(client)
+        spinning.set()
+
+        def spin_nodes():
+            while spinning.is_set() and context.ok():
+                node_executor.spin_once(timeout_sec=0.05)
+
+        spinner = threading.Thread(target=spin_nodes, name='depth_bench_nodes', daemon=True)
+        spinner.start()
         deadline = time.monotonic() + seconds + 20.0     # start-up: discovery, JIT caches
         started = None
         while time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+            client_executor.spin_once(timeout_sec=0.05)
             if latencies and started is None:
                 started = time.monotonic()
                 latencies.clear()           # drop the start-up scans (JIT, discovery)
@@ -233,16 +255,20 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                 percentile(latencies, 95), 'latency_samples': len(latencies),
                 'live_rate': rate, 'scans_per_s': len(latencies) / seconds,
                 'live_setup': 'driver process' if separate_driver else 'one process',
-                'live_source': 'sim',
+                'live_source': 'sim', 'live_executor': executor,
                 'packet_time_us': int(packet_time_us),
                 'node_latency_median_ms': percentile(node_ms, 50),
                 'node_latency_p95_ms': percentile(node_ms, 95),
                 'node_processing_median_ms': percentile(process_ms, 50),
                 'node_dropped_scans': int(depth.counters['dropped_scans']),
+                'node_lost_packets': int(depth.counters['lost_packets']),
                 'driver_pacing_resets': (int(driver.counters['pacing_resets'])
                                          if driver is not None else None),
                 'live_load_average': list(os.getloadavg())}
     finally:
+        spinning.clear()
+        if spinner is not None:
+            spinner.join(timeout=5.0)
         if process is not None:
             process.terminate()
             try:
@@ -250,10 +276,25 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
             except subprocess.TimeoutExpired:
                 process.kill()
         for node in nodes:
-            executor.remove_node(node)
+            node_executor.remove_node(node)
             node.destroy_node()
-        executor.shutdown(timeout_sec=1.0)
+        node_executor.shutdown(timeout_sec=1.0)
+        client_executor.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown(context=context)
+
+
+LIVE_EXECUTORS = ('single', 'events')
+
+
+def _node_executor(kind, context):
+    """Return the executor depth_node spins on: ``single`` (as ``ros2 run``) or ``events``."""
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind != 'single':
+        raise ValueError(f'executor {kind!r}: expected one of {LIVE_EXECUTORS}')
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
 
 
 def record_bag(scene, distance_m, frames, seed, folder):
@@ -312,7 +353,8 @@ def main(argv=None):
             payload.update(live_latency(args.scene, args.distance_m, args.latency_s, args.rate,
                                         not args.one_process, args.packet_time_us,
                                         estimator.config, args.live_source,
-                                        args.bag_frames, args.seed))
+                                        args.bag_frames, args.seed,
+                                        executor=args.executor))
     except (ValueError, OSError) as error:
         return fail('depth_bench', str(error))
     print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth+msgs '
