@@ -102,6 +102,35 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+def _still_ok():
+    """Tell whether rclpy's context is still up (False when a SIGINT lands while asking)."""
+    try:
+        return rclpy.ok()
+    except KeyboardInterrupt:
+        return False
+
+
+EXECUTORS = ('single', 'events')
+
+
+def make_executor(kind='single', context=None):
+    """Return the executor a node spins on.
+
+    ``single``: rclpy's SingleThreadedExecutor (what :func:`run_node` uses); ``events``:
+    rclpy's experimental EventsExecutor (C++ event queue, cheaper per callback: depth_node
+    keeps up with 50 instead of 32 scans/s of a 60 Hz bag replay here) — for measurements
+    only: depth_node under `ros2 run` on it, stopped by SIGINT, aborted ("Destroying
+    callback manager with callbacks remaining") or hung in 4 of 8 runs, so no node runs on
+    it.
+    """
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if kind != 'single':
+        raise ValueError(f'executor {kind!r}: expected one of {"/".join(EXECUTORS)}')
+    return SingleThreadedExecutor(context=context)
+
+
 def run_node(node_factory, args=None, program=None):
     """Jazzy main loop: init, spin until Ctrl-C / SIGTERM / external shutdown, clean up.
 
@@ -132,7 +161,7 @@ def run_node(node_factory, args=None, program=None):
     except RCLError:
         # SIGINT between the node's construction and the spin shuts the context down
         # before the executor starts: rcl then refuses the spin — a shutdown, not a bug
-        if rclpy.ok():
+        if _still_ok():
             raise
     finally:
         executor.shutdown()

@@ -194,16 +194,17 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
 
     from evspec_depth.depth_node import DepthNode
     from evspec_driver.driver_node import DriverNode
-    from evspec_driver.ros_utils import SENSOR_QOS
+    from evspec_driver.ros_utils import SENSOR_QOS, make_executor
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     if domain_id is None:
         domain_id = 100 + os.getpid() % 100
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     # depth_node on its own executor thread, as `ros2 run` spins it (ros_utils.run_node: a
-    # SingleThreadedExecutor; EventsExecutor with executor='events'); the measuring client
+    # SingleThreadedExecutor; EventsExecutor with executor='events', as EVSPEC_EXECUTOR=events
+    # gives `ros2 run`); the measuring client
     # on another, so its image callbacks do not queue behind the node's packets
-    node_executor = _node_executor(executor, context)
+    node_executor = make_executor(executor, context)
     client_executor = SingleThreadedExecutor(context=context)
     nodes = []
     process = driver = None
@@ -281,20 +282,6 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
         node_executor.shutdown(timeout_sec=1.0)
         client_executor.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown(context=context)
-
-
-LIVE_EXECUTORS = ('single', 'events')
-
-
-def _node_executor(kind, context):
-    """Return the executor depth_node spins on: ``single`` (as ``ros2 run``) or ``events``."""
-    if kind == 'events':
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(context=context)
-    if kind != 'single':
-        raise ValueError(f'executor {kind!r}: expected one of {LIVE_EXECUTORS}')
-    from rclpy.executors import SingleThreadedExecutor
-    return SingleThreadedExecutor(context=context)
 
 
 def record_bag(scene, distance_m, frames, seed, folder):
