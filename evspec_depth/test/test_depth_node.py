@@ -118,3 +118,25 @@ def test_a_bad_parameter_is_refused_with_its_range(ros):
     with pytest.raises(ValueError, match='min_depth_m'):
         DepthNode(context=ros.context, parameter_overrides=[
             Parameter('min_depth_m', value=2.0), Parameter('max_depth_m', value=1.0)])
+
+
+def test_a_stalled_worker_bounds_the_intake_and_counts_the_drops(ros, plane_frames,
+                                                                 monkeypatch):
+    # packets are decoded in the callback; with nobody consuming them the queue keeps at
+    # most INTAKE_EVENTS decoded events and counts every packet it had to drop
+    from evspec_depth import depth_node as module
+    from evspec_driver.core.packets import EventPacketizer
+    frames, _ = plane_frames
+    depth = ros.add(DepthNode(context=ros.context))
+    depth._stop.set()
+    depth._worker.join(5.0)
+    assert not depth._worker.is_alive()
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    payloads = [c.payload for c in packetizer.feed(frames[0].events, frames[0].triggers)]
+    monkeypatch.setattr(module, 'INTAKE_EVENTS', 30_000)
+    for seq, payload in enumerate(payloads):
+        depth._on_events(_packet(payload, seq=seq))
+    sizes = [packet[0].size for packet in depth._intake]
+    assert depth._intake_events == sum(sizes) <= 30_000
+    assert depth.counters['dropped_packets'] == len(payloads) - len(sizes) > 0
+    assert depth.counters['packets'] == len(payloads) and depth.counters['bad_packets'] == 0
