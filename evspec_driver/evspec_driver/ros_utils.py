@@ -163,6 +163,13 @@ def run_node(node_factory, args=None, program=None):
         # before the executor starts: rcl then refuses the spin — a shutdown, not a bug
         if _still_ok():
             raise
+    except RuntimeError:
+        # SIGINT landing inside rclpy's C++ take of a message: rclpy's handler shuts the
+        # context down and pybind11 turns the KeyboardInterrupt raised mid-conversion into
+        # "RuntimeError: Unable to convert call argument '0' to Python object" (seen once
+        # in `make demo` with depth_node under a full-rate live stream) — a shutdown too
+        if _still_ok():
+            raise
     finally:
         executor.shutdown()
         if node is not None:
