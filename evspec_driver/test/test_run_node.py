@@ -1,5 +1,7 @@
-"""ros_utils.run_node: how a node's main loop ends (in a child process: it owns rclpy's
-default context and the signal handlers)."""
+"""ros_utils.run_node: how a node's main loop ends.
+
+In a child process: run_node owns rclpy's default context and the signal handlers.
+"""
 
 import subprocess
 import sys
