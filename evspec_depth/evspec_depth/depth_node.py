@@ -291,7 +291,6 @@ class DepthNode(Node):
         if jumped:
             # the decoder lives on this (executor) thread; the worker resets the scans
             self.decoder.reset()
-            self._last_seq = int(msg.seq)
         # decode here, not on the worker: the numba decoder releases the GIL, so packets
         # are decoded on one core while the worker computes depth on the other
         try:

@@ -163,7 +163,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     if use_numba and depth.dtype != np.float32:
         monotone = 0    # the shortcut's same-surface bounds are exact for float32 depths
     moves = np.empty((line.size, 3), np.int32) if use_numba else None   # pages on demand
-    pass_gate = gate if gate is not None else _NO_GATE
+    decode_gate = gate if gate is not None else _NO_GATE
+    pass_gate = decode_gate
     # numba: each pass's suspect flags, so that the next visits only what can change
     suspects = np.zeros(line.shape, np.uint8) if use_numba and int(iterations) > 1 \
         else _NO_GATE
@@ -179,9 +180,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 suspects if iteration < last else _NO_GATE, iteration > 0))
             if not changed:
                 break
-            numba_kernels().envelope_apply(moves, changed, line, depth,
-                                           gate if gate is not None else _NO_GATE, g.ray_a,
-                                           g.ray_b, g.line_centre, g.line_focal,
+            numba_kernels().envelope_apply(moves, changed, line, depth, decode_gate,
+                                           g.ray_a, g.ray_b, g.line_centre, g.line_focal,
                                            g.coef_alpha, g.coef_beta)
         else:
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
@@ -203,6 +203,5 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
             # not surely refused)
             pass_gate = np.zeros(line.shape, np.uint8)
             numba_kernels().envelope_region(moves, changed, max(int(radius), 1),
-                                            gate if gate is not None else _NO_GATE,
-                                            suspects, pass_gate)
+                                            decode_gate, suspects, pass_gate)
     return total

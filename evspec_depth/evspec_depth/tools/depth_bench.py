@@ -201,9 +201,9 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     # depth_node on its own executor thread, as `ros2 run` spins it (ros_utils.run_node: a
-    # SingleThreadedExecutor; EventsExecutor with executor='events', as EVSPEC_EXECUTOR=events
-    # gives `ros2 run`); the measuring client
-    # on another, so its image callbacks do not queue behind the node's packets
+    # SingleThreadedExecutor; executor='events' measures rclpy's EventsExecutor instead);
+    # the measuring client on another, so its image callbacks do not queue behind the
+    # node's packets
     node_executor = make_executor(executor, context)
     client_executor = SingleThreadedExecutor(context=context)
     nodes = []
