@@ -17,9 +17,10 @@ import numba
 import numpy as np
 
 STAT_FIRST, STAT_LAST, STAT_MEAN, STAT_ROBUST_MEAN = 0, 1, 2, 3
-GATE_MARGIN_US = 1e-5
-"""Slack [µs] of the decode's envelope-gate flags: a flag is 0 only where the exact gate
-(line-start table, which uniform starts match to 1e-6 µs) surely refuses."""
+GATE_MARGIN_US = 0.05
+"""Slack [µs] of the decode's envelope-gate flags: a flag is 0 only where the exact float64
+gate (line-start table, which uniform starts match to 1e-6 µs) surely refuses. The decode
+runs in float32: its residuals carry ≲ 0.005 µs of rounding at scan times up to 17 ms."""
 
 _jit = numba.njit(cache=True, nogil=True, error_model='numpy')
 
@@ -643,15 +644,29 @@ def time_map_first_add(t, x, y, p, origin_us, window_us, width, height, out_time
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
-def _pass_line(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_period):
-    """Nearest pass as :func:`_nearest_pass`, branch free: (line as float, residual [µs])."""
-    ke = 2.0 * np.floor((tc - phase_even - scan_start_us) * inv_period * 0.5 + 0.5)
-    ko = 2.0 * np.floor(((tc - phase_odd - scan_start_us) * inv_period - 1.0) * 0.5
-                        + 0.5) + 1.0
+def _pass_line32(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_period):
+    """Nearest pass as :func:`_nearest_pass` in float32, branch free: (line, residual [µs]).
+
+    Every argument is float32 and so is every constant: a float64 literal would promote
+    the lanes and halve the vector width.
+    """
+    half = np.float32(0.5)
+    one = np.float32(1.0)
+    two = np.float32(2.0)
+    ke = two * np.floor((tc - phase_even - scan_start_us) * inv_period * half + half)
+    ko = two * np.floor(((tc - phase_odd - scan_start_us) * inv_period - one) * half
+                        + half) + one
     re = tc - (scan_start_us + ke * line_period_us + phase_even)
     ro = tc - (scan_start_us + ko * line_period_us + phase_odd)
     even = abs(re) <= abs(ro)
     return (ke if even else ko), (re if even else ro)
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _depth_of_line32(line, ray_a, ray_b, line_centre, inv_focal, alpha, beta):
+    """:func:`_depth_of_line` in float32 (all arguments float32)."""
+    b = (line - line_centre) * inv_focal
+    return (alpha + beta * b) / (ray_a + ray_b * b)
 
 
 @_jit
@@ -660,11 +675,16 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                        line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_norm2,
                        ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
                        out_depth, line_start, gate_offset, cos_min, out_gate):
-    """:func:`decode_lines` in two vectorisable loops per row (same arithmetic, float64).
+    """:func:`decode_lines` in two vectorisable float32 loops per row.
+
+    The arithmetic of :func:`decode_lines` in float32 (twice the AVX2 lanes of float64:
+    the decode takes half the time). The inputs are float32 maps and times below 2^24 µs
+    of µs resolution; the residuals carry ≲ 0.005 µs of rounding, far below the timing
+    jitter (≥ 0.5 µs), and lines equal the float64 decode's except at exact ties.
 
     Loop 1 writes each pixel's latency (block latency corrected for the pixel's distance
     when ``inverse_reflectance`` is not empty) into the row scratch ``pixel_latency``
-    (W,) float64; loop 2 decodes with it. In one loop the per-pixel correction reads 9
+    (W,) float32; loop 2 decodes with it. In one loop the per-pixel correction reads 9
     arrays and writes 3, more runtime alias checks than LLVM vectorises (2.6× slower).
 
     ``out_gate`` (H, W) uint8 (size 0: skipped): 0 where the envelope's latency-law gate
@@ -674,58 +694,67 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
     then skips the zeros unread.
     """
     height, width = tmap.shape
+    f32 = np.float32
     correct = inverse_reflectance.size > 0
-    period = line_period_us
-    inv_period = 1.0 / period
-    inv_focal = 1.0 / line_focal
-    top = lines - 1.0
+    period = f32(line_period_us)
+    inv_period = f32(1.0 / line_period_us)
+    inv_focal = f32(1.0 / line_focal)
+    s0 = f32(scan_start_us)
+    centre = f32(line_centre)
+    al = f32(alpha)
+    be = f32(beta)
+    c2 = f32(centre_norm2)
+    off = f32(law_offset)
+    coeff = f32(law_coeff)
+    g_off = f32(gate_offset)
+    c_min = f32(cos_min)
+    margin = f32(GATE_MARGIN_US)
+    zero = f32(0.0)
+    one = f32(1.0)
+    two = f32(2.0)
+    top = f32(lines - 1.0)
+    nan = f32(np.nan)
     for v in range(height):
         if correct:
             for u in range(width):
-                tv = np.float64(tmap[v, u])
-                k, r = _pass_line(tv - latency[v, u], np.float64(phase_even[v, u]),
-                                  np.float64(phase_odd[v, u]), scan_start_us, period,
-                                  inv_period)
-                z = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
-                                   alpha, beta)
-                d2 = z * z * ray_norm2[v, u] - 2.0 * z * ray_dot_centre[v, u] + centre_norm2
-                lat = law_offset + law_coeff * d2 * inverse_reflectance[v, u]
-                pixel_latency[u] = lat if z > 0.0 else np.float64(latency[v, u])
+                k, r = _pass_line32(tmap[v, u] - latency[v, u], phase_even[v, u],
+                                    phase_odd[v, u], s0, period, inv_period)
+                z = _depth_of_line32(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
+                d2 = z * z * ray_norm2[v, u] - two * z * ray_dot_centre[v, u] + c2
+                lat = off + coeff * d2 * inverse_reflectance[v, u]
+                pixel_latency[u] = lat if z > zero else latency[v, u]
         else:
             for u in range(width):
                 pixel_latency[u] = latency[v, u]
         if out_gate.size == 0:
             for u in range(width):
-                tv = np.float64(tmap[v, u])
-                k, r = _pass_line(tv - pixel_latency[u], np.float64(phase_even[v, u]),
-                                  np.float64(phase_odd[v, u]), scan_start_us, period,
-                                  inv_period)
-                zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
-                                    alpha, beta)
-                ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+                tv = tmap[v, u]
+                k, r = _pass_line32(tv - pixel_latency[u], phase_even[v, u],
+                                    phase_odd[v, u], s0, period, inv_period)
+                zk = _depth_of_line32(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
+                ok = (tv == tv) and k >= zero and k <= top and abs(r) <= period and zk > zero
                 out_line[v, u] = np.int32(k) if ok else -1
-                out_resid[v, u] = r if ok else np.nan
-                out_depth[v, u] = zk if ok else np.nan
+                out_resid[v, u] = r if ok else nan
+                out_depth[v, u] = zk if ok else nan
             continue
         for u in range(width):
-            tv = np.float64(tmap[v, u])
+            tv = tmap[v, u]
             lat = pixel_latency[u]
-            pe = np.float64(phase_even[v, u])
-            po = np.float64(phase_odd[v, u])
-            k, r = _pass_line(tv - lat, pe, po, scan_start_us, period, inv_period)
-            zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal, alpha,
-                                beta)
-            ok = (tv == tv) and k >= 0.0 and k <= top and abs(r) <= period and zk > 0.0
+            pe = phase_even[v, u]
+            po = phase_odd[v, u]
+            k, r = _pass_line32(tv - lat, pe, po, s0, period, inv_period)
+            zk = _depth_of_line32(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
+            ok = (tv == tv) and k >= zero and k <= top and abs(r) <= period and zk > zero
             out_line[v, u] = np.int32(k) if ok else -1
-            out_resid[v, u] = r if ok else np.nan
-            out_depth[v, u] = zk if ok else np.nan
+            out_resid[v, u] = r if ok else nan
+            out_depth[v, u] = zk if ok else nan
             # the envelope's gate from this pass, conservative by GATE_MARGIN_US
             # (uniform line starts: the table differs from start + k·T by ≤ 1e-6 µs)
-            en = r + lat - gate_offset
-            odd = k - 2.0 * np.floor(k * 0.5) > 0.5
+            en = r + lat - g_off
+            odd = k - two * np.floor(k * f32(0.5)) > f32(0.5)
             ep = en + period + ((po - pe) if odd else (pe - po))
-            out_gate[v, u] = 1 if (ok and k >= 1.0 and en > -GATE_MARGIN_US
-                                   and ep * cos_min <= en + GATE_MARGIN_US) else 0
+            out_gate[v, u] = 1 if (ok and k >= one and en > -margin
+                                   and ep * c_min <= en + margin) else 0
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')

@@ -212,7 +212,7 @@ class DepthEstimator:
                 'time': np.empty(height * width, np.float32),
                 'resid': np.empty((height, width), np.float32),
                 'depth0': np.empty((height, width), np.float32),
-                'row_latency': np.empty(width, np.float64),
+                'row_latency': np.empty(width, np.float32),
                 'run_start': np.empty((height, width), np.int32),
                 'window_sum': np.empty(width, np.int32),
                 'off_mask': np.zeros((height, width), np.uint8),
