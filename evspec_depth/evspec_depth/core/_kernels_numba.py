@@ -569,9 +569,10 @@ def finalize(line_int, fit, support, min_support, analytic, line_centre, line_fo
             if use_support and keep and support[v, u] < min_support:
                 keep = False
                 dropped += 1
-            if analytic:
-                z = _depth_of_line(ln, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
-                                   alpha, beta)
+            if analytic:     # float32, as :func:`_triangulate_line` (the fused kernel)
+                z = np.float64(_depth_of_line32(
+                    np.float32(ln), ray_a[v, u], ray_b[v, u], np.float32(line_centre),
+                    np.float32(inv_focal), np.float32(alpha), np.float32(beta)))
             else:
                 z = -1.0
                 pos = ln * steps
@@ -762,8 +763,9 @@ def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, r
                       ray_x, ray_y, plane_normal, plane_offset, steps, lines_max):
     """Depth [m] of fractional line ``ln`` at pixel (v, u) (-1 when outside the table)."""
     if analytic:
-        return _depth_of_line(ln, ray_a[v, u], ray_b[v, u], line_centre, inv_focal, alpha,
-                              beta)
+        f32 = np.float32
+        return np.float64(_depth_of_line32(f32(ln), ray_a[v, u], ray_b[v, u], f32(line_centre),
+                                           f32(inv_focal), f32(alpha), f32(beta)))
     pos = ln * steps
     if not (pos >= 0.0 and pos <= lines_max):
         return -1.0
@@ -824,6 +826,13 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     rejected = 0
     valid = 0
     lag = half if refine else 0
+    line_row = np.empty(width, np.float32)
+    centre32 = np.float32(line_centre)
+    inv_focal32 = np.float32(inv_focal)
+    alpha32 = np.float32(alpha)
+    beta32 = np.float32(beta)
+    min_d32 = _float32_at_least(min_depth)     # z32 >= min_d32 ⇔ z32 >= min_depth
+    max_d32 = _float32_at_most(max_depth)
     for r in range(height + lag):
         if r < height:
             if r == 0:
@@ -925,14 +934,15 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 support_row[u] = (pair_right[u] + pair_right[u + 1] + down_above[u + 1]
                                   + down[u + 1] + right_down_above[u] + right_down[u + 1]
                                   + left_down_above[u + 2] + left_down[u + 1])
-        # 5. line choice, support filter, triangulation (vectorised when analytic)
+        # 5. line choice (float32), support filter, triangulation (vectorised when
+        # analytic, in float32 as :func:`_triangulate_line`)
         if refine:
             for u in range(width):
                 f = fit_row[u]
-                fit_row[u] = np.float64(np.float32(f)) if f == f else np.float64(line[v, u])
+                line_row[u] = np.float32(f) if f == f else np.float32(line[v, u])
         else:
             for u in range(width):
-                fit_row[u] = line[v, u]
+                line_row[u] = np.float32(line[v, u])
         if not use_support:
             for u in range(width):
                 support_row[u] = 8
@@ -943,12 +953,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         if analytic:
             for u in range(width):
                 k = line[v, u]
-                ln = fit_row[u]
+                ln = line_row[u]
                 weak = support_row[u] < min_support
                 has = k >= 0
-                z = _depth_of_line(ln, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
-                                   alpha, beta)
-                keep = has & (~weak) & (z >= min_depth) & (z <= max_depth)
+                z = _depth_of_line32(ln, ray_a[v, u], ray_b[v, u], centre32, inv_focal32,
+                                     alpha32, beta32)
+                keep = has & (~weak) & (z >= min_d32) & (z <= max_d32)
                 row_rejected += np.int32(has & weak)
                 row_valid += np.int32(keep)
                 out_line[v, u] = ln if keep else np.nan
@@ -956,7 +966,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         else:
             for u in range(width):
                 k = line[v, u]
-                ln = fit_row[u]
+                ln = np.float64(line_row[u])
                 weak = support_row[u] < min_support
                 has = k >= 0
                 z = _triangulate_line(ln, v, u, False, line_centre, inv_focal, alpha,
