@@ -231,3 +231,37 @@ def test_envelope_region_marks_suspects_near_moves_and_pixels_next_to_one():
                 if g.size:
                     want &= g > 0
                 np.testing.assert_array_equal(out, want.astype(np.uint8))
+
+
+@pytest.mark.parametrize('scene, distance_m', [('plane', 0.6), ('branch', 1.0)])
+def test_float32_decode_gate_flags_are_conservative(calib, scene, distance_m):
+    """Every pixel the float32 decode flags 0 fails the envelope's exact float64 gate."""
+    from evspec_depth.core import surface_envelope as se
+    from evspec_depth.core.pipeline import DepthEstimator
+    from evspec_driver.core.virtual_rig import VirtualRig
+    _numba_or_skip()
+    rig = VirtualRig(scene, 'portable', seed=1, scene_params={'distance_m': distance_m},
+                     encode=False)
+    frame = rig.frame()
+    est = DepthEstimator(calib)
+    tmap = est.time_map(frame.events, int(frame.triggers['t'][0])).time_us
+    field_ = est.latency_field(tmap)
+    line, _, _ = est._decode(tmap, field_, est.prior)
+    assert est._gate_valid
+    gate = est._buffers()['gate']
+    g = est.geometry
+    k = line.astype(np.int64)
+    v, u = np.nonzero(k >= 1)
+    k = k[v, u]
+    t = tmap[v, u].astype(np.float64)
+    odd = k % 2 == 1
+    pe = g.phase_even_us[v, u].astype(np.float64)
+    po = g.phase_odd_us[v, u].astype(np.float64)
+    offset = est.prior.offset_us
+    excess_now = t - (g.line_start_us[k] + np.where(odd, po, pe)) - offset
+    excess_prev = t - (g.line_start_us[k - 1] + np.where(odd, pe, po)) - offset
+    exact_pass = (excess_now > 0) & (excess_prev * se.COS_MIN <= excess_now)
+    assert exact_pass.sum() > 100
+    assert not np.any(exact_pass & (gate[v, u] == 0))
+    # and the margin is tight: the flags skip most pixels the exact gate refuses
+    assert np.count_nonzero(gate[v, u] == 0) > 0.5 * np.count_nonzero(~exact_pass)
