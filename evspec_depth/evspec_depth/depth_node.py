@@ -388,7 +388,7 @@ class DepthNode(Node):
                     self._ingest(*packet)
                     continue
                 scan = self._queue.popleft()
-                if self.node_config.skip_when_behind and scan.events.size and \
+                if self.node_config.skip_when_behind and scan.event_count and \
                         len(self._intake) > SKIP_BACKLOG_PACKETS:
                     self.counters['dropped_scans'] += 1     # a newer scan is on its way
                     continue
@@ -403,7 +403,7 @@ class DepthNode(Node):
         if self._pending_config is not None:
             config, self._pending_config = self._pending_config, None
             self.stream.estimator.reconfigure(config)
-        if not scan.events.size:
+        if not scan.event_count:
             self.counters['empty_scans'] += 1
             self._warn('empty', f'scan {scan.index} has no events (projector off or '
                        'covered?)')

@@ -48,6 +48,22 @@ def feed(assembler, events, triggers, chunk_us=1000):
     return scans + assembler.flush()
 
 
+
+def test_scan_events_are_joined_only_when_read():
+    """A closed scan keeps its packets' chunks; ``events`` joins them on the first read.
+
+    Joining ≈ 300 k packed records costs ≈ 4 ms at the close (measured in the live node):
+    a per-packet time map never needs the joined array.
+    """
+    events, triggers = synthetic_frames(2)
+    scans = feed(ScanAssembler(tail_us=600), events, triggers)
+    scan = scans[0]
+    assert scan._events is None and len(scan._chunks) > 10       # not joined at the close
+    assert scan.event_count == 3000 and scan._events is None
+    inside = events[(events['t'] >= 1000) & (events['t'] < 1000 + 13600)]
+    np.testing.assert_array_equal(scan.events, inside)
+    assert scan.events is scan.events and scan._chunks is None     # joined once
+
 def test_scans_start_at_triggers_and_close_after_the_active_part():
     events, triggers = synthetic_frames(4)
     asm = ScanAssembler(tail_us=600)
@@ -163,6 +179,8 @@ def test_time_map_built_per_packet_gives_the_same_depth(calib, plane_frames, use
     assert len(out[True]) == len(out[False]) == 2
     built = [o.scan.partial is not None for o in out[True]]
     assert built == ([True, True] if use_triggers else [False, True])   # gap: origin later
+    # depth from a per-packet time map never joins the scan's event chunks
+    assert all(o.scan._events is None for o in out[True] if o.scan.partial is not None)
     for a, b in zip(out[True], out[False]):
         np.testing.assert_array_equal(a.result.time_us, b.result.time_us)
         np.testing.assert_array_equal(a.result.depth, b.result.depth)

@@ -225,7 +225,7 @@ def recording_plane_scans(calib, path, distance_m, power=1.0, reflectance=1.0, m
             stream.timeline.add(t_us, mode, p)
         scans, _ = stream.push(chunk.events, chunk.triggers)
         for scan in scans:
-            if scan.events.size and len(out) < max_scans:
+            if scan.event_count and len(out) < max_scans:
                 tm = stream.estimator.time_map(scan.events, scan.origin_us)
                 out.append(PlaneScan(tm.time_us, float(distance_m), tuple(normal),
                                      float(reflectance), float(power)))

@@ -26,7 +26,6 @@ Pure numpy, no ROS.
 """
 
 import bisect
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,7 +34,6 @@ from evspec_driver.core.events import EVENT_DTYPE
 PROJECTOR_OFF, PROJECTOR_SCAN, PROJECTOR_FLASH = 0, 1, 2
 
 
-@dataclass
 class Scan:
     """The events of one projector scan.
 
@@ -46,19 +44,47 @@ class Scan:
     scan's events (packet headers), in order; ``index``: running scan number;
     ``partial``: what the assembler's ``accumulator`` built from the events as they came
     (a per-packet time map; None without one).
+
+    ``events`` may be given as the list of the packets' chunks: they are joined on the
+    first read of :attr:`events`, not at the close. Joining a VGA scan (≈ 300 k packed
+    13-byte records, 4 MB) costs ≈ 4 ms here, and a scan whose time map was built per
+    packet (``partial``) never needs the joined array — :attr:`event_count` does not
+    join.
     """
 
-    index: int
-    origin_us: int
-    origin_source: str
-    events: np.ndarray
-    t_last_us: int
-    tokens: list = field(default_factory=list)
-    partial: object = None
+    def __init__(self, index, origin_us, origin_source, events, t_last_us, tokens=None,
+                 partial=None):
+        self.index = int(index)
+        self.origin_us = int(origin_us)
+        self.origin_source = origin_source
+        if isinstance(events, np.ndarray):
+            self._events, self._chunks = events, None
+            self._count = int(events.size)
+        else:
+            self._events, self._chunks = None, list(events)
+            self._count = sum(int(c.size) for c in self._chunks)
+        self.t_last_us = int(t_last_us)
+        self.tokens = list(tokens) if tokens is not None else []
+        self.partial = partial
+
+    @property
+    def events(self):
+        """``EVENT_DTYPE`` (n,) array of the scan's events (joined on first read)."""
+        if self._events is None:
+            self._events = np.concatenate(self._chunks) if self._chunks else \
+                np.empty(0, EVENT_DTYPE)
+            self._chunks = None
+        return self._events
 
     @property
     def event_count(self):
-        return int(self.events.size)
+        """Number of events, without joining the packets' chunks."""
+        return self._count
+
+    def __repr__(self):
+        return (f'Scan(index={self.index}, origin_us={self.origin_us}, '
+                f'origin_source={self.origin_source!r}, events={self._count}, '
+                f't_last_us={self.t_last_us})')
 
 
 class RigTimeline:
@@ -329,13 +355,13 @@ class ScanAssembler:
         return []
 
     def _finish(self, scan):
-        events = np.concatenate(scan.chunks) if scan.chunks else np.empty(0, EVENT_DTYPE)
-        if not events.size:
+        if not scan.count:
             self.counters['empty_scans'] += 1
         self.counters['scans'] += 1
         index = self._next_index
         self._next_index += 1
-        return Scan(index, scan.origin_us, scan.source, events, scan.t_last, scan.tokens,
+        # the chunks, joined only if someone reads Scan.events (Scan's docstring)
+        return Scan(index, scan.origin_us, scan.source, scan.chunks, scan.t_last, scan.tokens,
                     scan.partial)
 
     # --- gap mode --------------------------------------------------------------------

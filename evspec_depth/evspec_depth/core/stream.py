@@ -132,7 +132,7 @@ class DepthStream:
 
         ``power``: projector power of the scan (default: the timeline's at its origin).
         """
-        if not scan.events.size:
+        if not scan.event_count:
             return None
         origin = scan.origin_us
         if scan.origin_source == 'gap':
