@@ -48,7 +48,6 @@ def feed(assembler, events, triggers, chunk_us=1000):
     return scans + assembler.flush()
 
 
-
 def test_scan_events_are_joined_only_when_read():
     """A closed scan keeps its packets' chunks; ``events`` joins them on the first read.
 
@@ -63,6 +62,7 @@ def test_scan_events_are_joined_only_when_read():
     inside = events[(events['t'] >= 1000) & (events['t'] < 1000 + 13600)]
     np.testing.assert_array_equal(scan.events, inside)
     assert scan.events is scan.events and scan._chunks is None     # joined once
+
 
 def test_scans_start_at_triggers_and_close_after_the_active_part():
     events, triggers = synthetic_frames(4)

@@ -69,7 +69,7 @@ class Scan:
 
     @property
     def events(self):
-        """``EVENT_DTYPE`` (n,) array of the scan's events (joined on first read)."""
+        """Return the scan's events, ``EVENT_DTYPE`` (n,), joined on the first read."""
         if self._events is None:
             self._events = np.concatenate(self._chunks) if self._chunks else \
                 np.empty(0, EVENT_DTYPE)
@@ -78,7 +78,7 @@ class Scan:
 
     @property
     def event_count(self):
-        """Number of events, without joining the packets' chunks."""
+        """Return the number of events (without joining the packets' chunks)."""
         return self._count
 
     def __repr__(self):
