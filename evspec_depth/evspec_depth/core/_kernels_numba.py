@@ -221,6 +221,7 @@ def _nearest_pass(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _depth_of_line(line, ray_a, ray_b, line_centre, inv_focal, alpha, beta):
+    """Depth [m] of a (fractional) line at one pixel; float32 when every argument is."""
     b = (line - line_centre) * inv_focal
     return (alpha + beta * b) / (ray_a + ray_b * b)
 
@@ -569,23 +570,10 @@ def finalize(line_int, fit, support, min_support, analytic, line_centre, line_fo
             if use_support and keep and support[v, u] < min_support:
                 keep = False
                 dropped += 1
-            if analytic:     # float32, as :func:`_triangulate_line` (the fused kernel)
-                z = np.float64(_depth_of_line32(
-                    np.float32(ln), ray_a[v, u], ray_b[v, u], np.float32(line_centre),
-                    np.float32(inv_focal), np.float32(alpha), np.float32(beta)))
-            else:
-                z = -1.0
-                pos = ln * steps
-                if keep and pos >= 0.0 and pos <= lines_max:
-                    i0 = int(pos)
-                    if i0 >= lines_max:
-                        i0 = lines_max - 1
-                    w = pos - i0
-                    nx = plane_normal[i0, 0] * (1 - w) + plane_normal[i0 + 1, 0] * w
-                    ny = plane_normal[i0, 1] * (1 - w) + plane_normal[i0 + 1, 1] * w
-                    nz = plane_normal[i0, 2] * (1 - w) + plane_normal[i0 + 1, 2] * w
-                    d = plane_offset[i0] * (1 - w) + plane_offset[i0 + 1] * w
-                    z = d / (nx * ray_x[v, u] + ny * ray_y[v, u] + nz)
+            # as the fused kernel (float32 when analytic): bit for bit the same depths
+            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
+                                  ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
+                                  steps, lines_max)
             keep = keep and z >= min_depth and z <= max_depth
             out_line[v, u] = ln if keep else np.nan
             out_depth[v, u] = z if keep else np.nan
@@ -663,13 +651,6 @@ def _pass_line32(tc, phase_even, phase_odd, scan_start_us, line_period_us, inv_p
     return (ke if even else ko), (re if even else ro)
 
 
-@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
-def _depth_of_line32(line, ray_a, ray_b, line_centre, inv_focal, alpha, beta):
-    """:func:`_depth_of_line` in float32 (all arguments float32)."""
-    b = (line - line_centre) * inv_focal
-    return (alpha + beta * b) / (ray_a + ray_b * b)
-
-
 @_jit
 def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff,
                        phase_even, phase_odd, scan_start_us, line_period_us, lines,
@@ -720,7 +701,7 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
             for u in range(width):
                 k, r = _pass_line32(tmap[v, u] - latency[v, u], phase_even[v, u],
                                     phase_odd[v, u], s0, period, inv_period)
-                z = _depth_of_line32(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
+                z = _depth_of_line(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
                 d2 = z * z * ray_norm2[v, u] - two * z * ray_dot_centre[v, u] + c2
                 lat = off + coeff * d2 * inverse_reflectance[v, u]
                 pixel_latency[u] = lat if z > zero else latency[v, u]
@@ -732,7 +713,7 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                 tv = tmap[v, u]
                 k, r = _pass_line32(tv - pixel_latency[u], phase_even[v, u],
                                     phase_odd[v, u], s0, period, inv_period)
-                zk = _depth_of_line32(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
+                zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
                 ok = (tv == tv) and k >= zero and k <= top and abs(r) <= period and zk > zero
                 out_line[v, u] = np.int32(k) if ok else -1
                 out_resid[v, u] = r if ok else nan
@@ -744,7 +725,7 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
             pe = phase_even[v, u]
             po = phase_odd[v, u]
             k, r = _pass_line32(tv - lat, pe, po, s0, period, inv_period)
-            zk = _depth_of_line32(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
+            zk = _depth_of_line(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
             ok = (tv == tv) and k >= zero and k <= top and abs(r) <= period and zk > zero
             out_line[v, u] = np.int32(k) if ok else -1
             out_resid[v, u] = r if ok else nan
@@ -764,8 +745,8 @@ def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, r
     """Depth [m] of fractional line ``ln`` at pixel (v, u) (-1 when outside the table)."""
     if analytic:
         f32 = np.float32
-        return np.float64(_depth_of_line32(f32(ln), ray_a[v, u], ray_b[v, u], f32(line_centre),
-                                           f32(inv_focal), f32(alpha), f32(beta)))
+        return np.float64(_depth_of_line(f32(ln), ray_a[v, u], ray_b[v, u], f32(line_centre),
+                                         f32(inv_focal), f32(alpha), f32(beta)))
     pos = ln * steps
     if not (pos >= 0.0 and pos <= lines_max):
         return -1.0
@@ -956,8 +937,8 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 ln = line_row[u]
                 weak = support_row[u] < min_support
                 has = k >= 0
-                z = _depth_of_line32(ln, ray_a[v, u], ray_b[v, u], centre32, inv_focal32,
-                                     alpha32, beta32)
+                z = _depth_of_line(ln, ray_a[v, u], ray_b[v, u], centre32, inv_focal32,
+                                   alpha32, beta32)
                 keep = has & (~weak) & (z >= min_d32) & (z <= max_d32)
                 row_rejected += np.int32(has & weak)
                 row_valid += np.int32(keep)
