@@ -404,13 +404,29 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
     return changed
 
 
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _line_fit_at(n, s1, s2, sk, sjk, i):
+    """Value at ``i`` of the least-squares line through the window's integer moments.
+
+    ``n`` points, ``s1 = Σ j``, ``s2 = Σ j²``, ``sk = Σ k``, ``sjk = Σ j·k`` (int64, exact:
+    rows and lines are small integers); the slope ``(n·Σjk − Σj·Σk) / (n·Σj² − (Σj)²)``
+    (0 when the window has one row) — the textbook centred fit in one pass over the
+    window instead of two, with the same value up to rounding.
+    """
+    den = n * s2 - s1 * s1
+    slope = np.float64(n * sjk - s1 * sk) / np.float64(den) if den > 0 else 0.0
+    inv_n = 1.0 / np.float64(n)
+    return np.float64(sk) * inv_n + slope * (np.float64(i) - np.float64(s1) * inv_n)
+
+
 @_jit
 def _fit_run(col, weight, n, half, s1, sk, out):
     """Windowed least-squares line fit over a run of ``n`` rows.
 
     A full symmetric window of unit weights needs no slope: the line's value at the centre
     is the window mean (the linear term cancels) — most pixels, from two prefix sums. Clipped
-    windows (run ends) and windows with rejected pixels sum their moments directly.
+    windows (run ends) and windows with rejected pixels (weights 0/1) fit a line through
+    their integer moments (:func:`_line_fit_at`).
     """
     s1[0] = 0.0
     sk[0] = 0.0
@@ -429,23 +445,23 @@ def _fit_run(col, weight, n, half, s1, sk, out):
             lo = 0
         if hi > n:
             hi = n
-        c = s1[hi] - s1[lo]
-        if c < 2.5:
+        c = 0
+        m1 = 0
+        m2 = 0
+        mk = 0
+        mjk = 0
+        for j in range(lo, hi):
+            if weight[j] != 0.0:
+                k = np.int64(col[j])
+                c += 1
+                m1 += j
+                m2 += j * j
+                mk += k
+                mjk += j * k
+        if c < 3:
             out[i] = np.nan
             continue
-        mk = (sk[hi] - sk[lo]) / c
-        mv = 0.0
-        for j in range(lo, hi):
-            mv += weight[j] * j
-        mv /= c
-        cvv = 0.0
-        cvk = 0.0
-        for j in range(lo, hi):
-            dj = j - mv
-            cvv += weight[j] * dj * dj
-            cvk += weight[j] * dj * (col[j] - mk)
-        slope = cvk / cvv if cvv > 1e-6 else 0.0
-        out[i] = mk + slope * (i - mv)
+        out[i] = _line_fit_at(c, m1, m2, mk, mjk, i)
 
 
 @_jit
@@ -859,19 +875,19 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 n = hi - lo + 1
                 if n < 3:
                     continue
-                mv = 0.5 * (lo + hi)
-                mk = 0.0
+                # run-relative rows, as the column code (bit for bit the same fit)
+                m1 = 0
+                m2 = 0
+                mk = 0
+                mjk = 0
                 for j in range(lo, hi + 1):
-                    mk += line[j, u]
-                mk /= n
-                cvv = 0.0
-                cvk = 0.0
-                for j in range(lo, hi + 1):
-                    dj = j - mv
-                    cvv += dj * dj
-                    cvk += dj * (line[j, u] - mk)
-                slope = cvk / cvv if cvv > 1e-6 else 0.0
-                fit_row[u] = mk + slope * (v - mv)
+                    jr = np.int64(j - s)
+                    k = np.int64(line[j, u])
+                    m1 += jr
+                    m2 += jr * jr
+                    mk += k
+                    mjk += jr * k
+                fit_row[u] = _line_fit_at(np.int64(n), m1, m2, mk, mjk, v - s)
             # 3. pixels far off their fit: their neighbours are refitted without them below
             todo = 0
             for u in range(width):
@@ -987,28 +1003,22 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         hi = v
         while hi + 1 < min(v + half + 1, height) and run_start[hi + 1, u] == s:
             hi += 1
-        c = 0.0
-        sv = 0.0
-        skk = 0.0
+        c = 0
+        m1 = 0
+        m2 = 0
+        mk = 0
+        mjk = 0
         for j in range(lo, hi + 1):
-            w = 1.0 - off_mask[j, u]
+            w = np.int64(1 - off_mask[j, u])
+            jr = np.int64(j - s)
+            kj = np.int64(line[j, u])
             c += w
-            sv += w * (j - s)
-            skk += w * line[j, u]
+            m1 += w * jr
+            m2 += w * jr * jr
+            mk += w * kj
+            mjk += w * jr * kj
         k = line[v, u]
-        f = np.nan
-        if c >= 2.5:
-            mk = skk / c
-            mv = sv / c
-            cvv = 0.0
-            cvk = 0.0
-            for j in range(lo, hi + 1):
-                w = 1.0 - off_mask[j, u]
-                dj = (j - s) - mv
-                cvv += w * dj * dj
-                cvk += w * dj * (line[j, u] - mk)
-            slope = cvk / cvv if cvv > 1e-6 else 0.0
-            f = mk + slope * ((v - s) - mv)
+        f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
         ln = np.float64(np.float32(f)) if f == f else np.float64(k)
         was = out_depth[v, u] == out_depth[v, u]
         keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0 here
