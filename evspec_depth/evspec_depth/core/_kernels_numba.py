@@ -977,11 +977,11 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         rejected += row_rejected
         valid += row_valid
     # refit, without the off pixels, every pixel whose window holds one (the column
-    # code's second fit; windows without an off pixel keep their first fit). A pixel's
-    # refit depends only on its run and the off flags, so each is queued once.
-    queued = np.zeros((height if nflag else 0, width), np.uint8)
-    queue = np.empty((nflag * (2 * half + 1), 2), np.int32)
-    nqueue = 0
+    # code's second fit; windows without an off pixel keep their first fit): per off
+    # pixel the rows of its column whose window reaches it, with the window's integer
+    # moments slid down the column (one row in, one out: exact, any order). A pixel's
+    # refit depends only on its run and the off flags, so each is done once.
+    done = np.zeros((height if nflag else 0, width), np.uint8)
     for i in range(nflag):
         v0 = flagged[i, 0]
         u = flagged[i, 1]
@@ -989,19 +989,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         e = v0
         while e + 1 < min(v0 + half + 1, height) and run_start[e + 1, u] == s:
             e += 1
-        for v in range(max(v0 - half, s), e + 1):
-            if queued[v, u] == 0:
-                queued[v, u] = 1
-                queue[nqueue, 0] = v
-                queue[nqueue, 1] = u
-                nqueue += 1
-    for i in range(nqueue):
-        v = queue[i, 0]
-        u = queue[i, 1]
-        s = run_start[v, u]
-        lo = max(v - half, s)
-        hi = v
-        while hi + 1 < min(v + half + 1, height) and run_start[hi + 1, u] == s:
+        first = max(v0 - half, s)
+        lo = max(first - half, s)
+        hi = first
+        while hi + 1 < min(first + half + 1, height) and run_start[hi + 1, u] == s:
             hi += 1
         c = 0
         m1 = 0
@@ -1017,18 +1008,44 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
             m2 += w * jr * jr
             mk += w * kj
             mjk += w * jr * kj
-        k = line[v, u]
-        f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
-        ln = np.float64(np.float32(f)) if f == f else np.float64(k)
-        was = out_depth[v, u] == out_depth[v, u]
-        keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0 here
-        z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
-                              ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                              steps, lines_max)
-        keep = keep and z >= min_depth and z <= max_depth
-        out_line[v, u] = ln if keep else np.nan
-        out_depth[v, u] = z if keep else np.nan
-        valid += (1 if keep else 0) - (1 if was else 0)
+        for v in range(first, e + 1):
+            if done[v, u] == 0:
+                done[v, u] = 1
+                k = line[v, u]
+                f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
+                ln = np.float64(np.float32(f)) if f == f else np.float64(k)
+                was = out_depth[v, u] == out_depth[v, u]
+                keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0
+                z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha,
+                                      beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
+                                      plane_offset, steps, lines_max)
+                keep = keep and z >= min_depth and z <= max_depth
+                out_line[v, u] = ln if keep else np.nan
+                out_depth[v, u] = z if keep else np.nan
+                valid += (1 if keep else 0) - (1 if was else 0)
+            # slide to v + 1: row v − half leaves (once inside the run), row v + 1 + half
+            # enters while the run reaches it
+            if v - half >= s:
+                j = v - half
+                w = np.int64(1 - off_mask[j, u])
+                jr = np.int64(j - s)
+                kj = np.int64(line[j, u])
+                c -= w
+                m1 -= w * jr
+                m2 -= w * jr * jr
+                mk -= w * kj
+                mjk -= w * jr * kj
+            j = v + 1 + half
+            if hi == j - 1 and j < height and run_start[j, u] == s:
+                hi = j
+                w = np.int64(1 - off_mask[j, u])
+                jr = np.int64(j - s)
+                kj = np.int64(line[j, u])
+                c += w
+                m1 += w * jr
+                m2 += w * jr * jr
+                mk += w * kj
+                mjk += w * jr * kj
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
     return rejected, valid, nflag
