@@ -13,6 +13,8 @@ evspec_depth:
     min_support: 1
     per_pixel_latency: true
     layer_split: true
+    envelope: true
+    envelope_radius_px: 3
     latency_block_px: 16
     reflectance_max: 1.0
     latency_tolerance_us: 4.0

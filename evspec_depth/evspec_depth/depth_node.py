@@ -50,8 +50,8 @@ except ImportError:  # pragma: no cover - depends on the installation
 
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
-                   'layer_split', 'envelope', 'latency_block_px', 'reflectance_max',
-                   'latency_tolerance_us')
+                   'layer_split', 'envelope', 'envelope_radius_px', 'latency_block_px',
+                   'reflectance_max', 'latency_tolerance_us')
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
 THROTTLE_S = 5.0
 INTAKE_PACKETS = 4000             # 4 s of 1 ms packets
@@ -180,6 +180,10 @@ class DepthNode(Node):
             'envelope': declare_bool(self, 'envelope', d.envelope,
                                      'pull pixels decoded lines too late (grazing flanks of '
                                      'dark surfaces) onto their surface\'s lower envelope'),
+            'envelope_radius_px': declare_int(self, 'envelope_radius_px',
+                                              d.envelope_radius_px, 1, 10,
+                                              'neighbours within this many pixels set the '
+                                              'lower envelope [px]'),
             'latency_block_px': declare_int(self, 'latency_block_px', d.latency_block_px, 4,
                                             128, 'block size of the latency field [px]'),
             'reflectance_max': declare_float(self, 'reflectance_max', d.reflectance_max,

@@ -49,7 +49,8 @@ class DepthConfig:
     through the time-map law; ``layer_split``: a second latency per block for a second
     depth layer (a thin object in front of a wall); ``envelope``: pull pixels decoded
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
-    surface (:mod:`.surface_envelope`); ``reflectance_max`` and
+    surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``;
+    ``reflectance_max`` and
     ``latency_tolerance_us``: the latency floor rule; ``refine`` (+ ``refine_half_window``
     rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit;
     ``outlier_filter`` + ``min_support``: neighbours a pixel needs; ``min_depth_m`` /
@@ -64,6 +65,7 @@ class DepthConfig:
     per_pixel_latency: bool = True
     layer_split: bool = True
     envelope: bool = True
+    envelope_radius_px: int = 3
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     refine: bool = True
@@ -82,7 +84,7 @@ class DepthConfig:
             _fail('time_statistic', self.time_statistic, f'one of {TIME_STATISTICS}')
         checks = {
             'cluster_us': (0.1, 1000.0), 'latency_block_px': (4, 128),
-            'latency_step': (1, 8),
+            'latency_step': (1, 8), 'envelope_radius_px': (1, 10),
             'reflectance_max': (1e-3, 10.0), 'latency_tolerance_us': (0.0, 100.0),
             'refine_half_window': (1, 50), 'refine_jump_lines': (1, 50),
             'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
@@ -407,8 +409,8 @@ class DepthEstimator:
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
-                                         backend=self.backend, monotone=self._monotone,
-                                         gate=gate)
+                                         radius=c.envelope_radius_px, backend=self.backend,
+                                         monotone=self._monotone, gate=gate)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()

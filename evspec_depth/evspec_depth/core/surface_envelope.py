@@ -36,7 +36,7 @@ import numpy as np
 
 from .backend import numba_kernels, resolve_backend
 
-RADIUS_PX = 5
+RADIUS_PX = 3
 QUANTILE = 0.15
 THRESHOLD_LINES = 1.2
 REL_TOL = 0.2

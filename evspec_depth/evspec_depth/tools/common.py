@@ -43,6 +43,8 @@ def add_depth_options(parser):
     parser.add_argument('--no-envelope', action='store_true',
                         help='no lower-envelope re-decode (faster; dark grazing flanks '
                              'stay lines too late)')
+    parser.add_argument('--envelope-radius-px', type=int, default=3,
+                        help='neighbourhood of the lower envelope [px] (default 3)')
     parser.add_argument('--no-layer-split', action='store_true',
                         help='one latency per block (faster; thin objects in front of a '
                              'wall get the wall\'s latency)')
@@ -58,6 +60,7 @@ def depth_config(args, **overrides):
     values = dict(time_statistic=args.statistic, refine=not args.no_refine,
                   outlier_filter=not args.no_outlier_filter,
                   envelope=not getattr(args, 'no_envelope', False),
+                  envelope_radius_px=getattr(args, 'envelope_radius_px', 3),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   reflectance_max=args.reflectance_max, backend=args.backend)
     values.update(overrides)

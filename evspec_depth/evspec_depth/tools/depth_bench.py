@@ -149,8 +149,8 @@ def bench_scans(estimator, scans, warmup, repeats):
     }
 
 
-LIVE_CONFIG_FIELDS = ('time_statistic', 'refine', 'outlier_filter', 'envelope', 'layer_split',
-                      'reflectance_max')
+LIVE_CONFIG_FIELDS = ('time_statistic', 'refine', 'outlier_filter', 'envelope',
+                      'envelope_radius_px', 'layer_split', 'reflectance_max')
 
 
 def node_overrides(config):
