@@ -133,6 +133,29 @@ def test_second_layer_backends_agree_on_random_histograms():
                 lf.second_layer(hist, min_votes, nearer, backend='numba'))
 
 
+def test_fused_layer_bins_equal_histogram_then_second_layer():
+    """The per-block fused kernel (numba path) vs depth_histogram → second_layer."""
+    from evspec_depth.core.backend import numba_kernels
+    rng = np.random.default_rng(7)
+    height, width, block = 70, 90, 16          # partial blocks at the right and bottom
+    nby, nbx = -(-height // block), -(-width // block)
+    depth = np.full((height, width), 1.6, np.float32)          # a wall ...
+    depth[10:50, 20:30] = 0.9                                  # ... a twig in front
+    depth[:, 60:] = rng.uniform(0.3, 3.0, (height, width - 60))  # clutter
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    depth[0, :5] = 0.004                                       # beyond the last bin
+    for nearer in (True, False):
+        for min_votes in (2, 5):
+            want = lf.second_layer(lf.depth_histogram(depth, block, nbx, nby, backend='numpy'),
+                                   min_votes, nearer, backend='numpy')
+            got = np.empty(nby * nbx, np.int32)
+            numba_kernels().layer_bins(depth, block, nbx, nby, lf.LAYER_STEP,
+                                       lf.INVERSE_DEPTH_BIN, lf.INVERSE_DEPTH_BINS,
+                                       float(min_votes), nearer, got)
+            np.testing.assert_array_equal(got, want)
+            assert (got >= 0).any()
+
+
 def test_decode_gate_flags_do_not_change_the_envelope(calib):
     """The decode's envelope-gate flags only skip pixels the exact gate refuses."""
     from evspec_depth.core.backend import numba_kernels

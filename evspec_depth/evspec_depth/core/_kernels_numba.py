@@ -1437,6 +1437,39 @@ def envelope_region(moves, count, radius, gate, suspects, out):
                     out[y, x] = gate[y, x] != 0 if gated else 1
 
 
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _second_layer_bin(h, min_votes, nearer, smooth):
+    """The second-layer bin of one block's inverse-depth histogram ``h`` (-1 = none)."""
+    n = h.size
+    total = 0
+    for i in range(n):
+        total += h[i]
+    if total < min_votes:
+        return -1          # no bin sum of three can reach min_votes
+    dom = 0
+    for i in range(n):
+        s = np.float64(h[i])
+        if i > 0:
+            s += h[i - 1]
+        if i < n - 1:
+            s += h[i + 1]
+        smooth[i] = s
+        if s > smooth[dom]:
+            dom = i
+    if total - smooth[dom] < min_votes:
+        return -1          # every bin sum clear of dom ± 1 is at most what is left
+    second = 0
+    best = -np.inf
+    for i in range(n):
+        s = -1.0 if abs(i - dom) <= 2 else smooth[i]
+        if s > best:
+            best = s
+            second = i
+    if best >= min_votes:
+        return max(second, dom) if nearer else second
+    return -1
+
+
 @_jit
 def second_layer(hist, min_votes, nearer, out):
     """Per block the bin of its second depth layer (``latency_field.second_layer``).
@@ -1448,36 +1481,36 @@ def second_layer(hist, min_votes, nearer, out):
     nblocks, n = hist.shape
     smooth = np.empty(n, np.float64)
     for b in range(nblocks):
-        total = 0
-        for i in range(n):
-            total += hist[b, i]
-        if total < min_votes:
-            out[b] = -1          # no bin sum of three can reach min_votes
-            continue
-        dom = 0
-        for i in range(n):
-            s = np.float64(hist[b, i])
-            if i > 0:
-                s += hist[b, i - 1]
-            if i < n - 1:
-                s += hist[b, i + 1]
-            smooth[i] = s
-            if s > smooth[dom]:
-                dom = i
-        if total - smooth[dom] < min_votes:
-            out[b] = -1          # every bin sum clear of dom ± 1 is at most what is left
-            continue
-        second = 0
-        best = -np.inf
-        for i in range(n):
-            s = -1.0 if abs(i - dom) <= 2 else smooth[i]
-            if s > best:
-                best = s
-                second = i
-        if best >= min_votes:
-            out[b] = max(second, dom) if nearer else second
-        else:
-            out[b] = -1
+        out[b] = _second_layer_bin(hist[b], min_votes, nearer, smooth)
+
+
+@_jit
+def layer_bins(depth, block, nbx, nby, step, inv_bin, nbins, min_votes, nearer, out):
+    """:func:`depth_histogram` then :func:`second_layer`, one block at a time.
+
+    The block's histogram lives in one small buffer (L1) instead of a (blocks, bins)
+    array written and read back; the same bins, the same ``out`` (blocks,) int32.
+    """
+    height, width = depth.shape
+    hist = np.zeros(nbins, np.int32)
+    smooth = np.empty(nbins, np.float64)
+    for by in range(nby):
+        for bx in range(nbx):
+            v0 = by * block
+            u0 = bx * block
+            # the rows / columns of the full-image grid (multiples of step) in the block
+            vs = v0 + (-v0) % step
+            us = u0 + (-u0) % step
+            for v in range(vs, min(v0 + block, height), step):
+                for u in range(us, min(u0 + block, width), step):
+                    z = depth[v, u]
+                    if z > 0.0:
+                        b = int((1.0 / z) / inv_bin)
+                        if b >= nbins:
+                            b = nbins - 1
+                        hist[b] += 1
+            out[by * nbx + bx] = _second_layer_bin(hist, min_votes, nearer, smooth)
+            hist[:] = 0
 
 
 @_jit

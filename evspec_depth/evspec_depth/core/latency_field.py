@@ -524,9 +524,16 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
     that layer's latency is resolved with the floor rule (and its layer neighbours).
     """
     nby, nbx = model.shape
-    dh = depth_histogram(depth, block, nbx, nby, backend=backend)
-    layer_bin = second_layer(dh, max(2, min_votes // (LAYER_STEP * LAYER_STEP)), nearer,
-                             backend)
+    bin_votes = max(2, min_votes // (LAYER_STEP * LAYER_STEP))
+    if resolve_backend(backend) == 'numba':
+        # histogram and second layer fused per block (the same bins)
+        layer_bin = np.empty(nby * nbx, np.int32)
+        numba_kernels().layer_bins(depth, block, nbx, nby, LAYER_STEP, INVERSE_DEPTH_BIN,
+                                   INVERSE_DEPTH_BINS, float(bin_votes), bool(nearer),
+                                   layer_bin)
+    else:
+        dh = depth_histogram(depth, block, nbx, nby, backend=backend)
+        layer_bin = second_layer(dh, bin_votes, nearer, backend)
     nblocks = nby * nbx
     nan = np.full(nblocks, np.nan)
     if not (layer_bin >= 0).any():
