@@ -1439,7 +1439,7 @@ def envelope_region(moves, count, radius, gate, suspects, out):
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _second_layer_bin(h, min_votes, nearer, smooth):
-    """The second-layer bin of one block's inverse-depth histogram ``h`` (-1 = none)."""
+    """Return the second-layer bin of one block's inverse-depth histogram ``h`` (-1 = none)."""
     n = h.size
     total = 0
     for i in range(n):

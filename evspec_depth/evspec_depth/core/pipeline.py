@@ -246,7 +246,8 @@ class DepthEstimator:
         """Run every stage once on a synthetic scan so the first real scan is not slow.
 
         The numba kernels load (or compile) on their first call — hundreds of ms that a
-        node would otherwise spend on its first scan while packets pile up. The scan: ON
+        node would otherwise spend on its first scan while packets pile up (the per-packet
+        time map's kernels as well, when the configuration builds one). The scan: ON
         events at the exact beam times of a frontal plane at ``depth_m`` with a nearer
         patch at ``near_m`` (a second depth layer). Returns the :class:`DepthResult`.
         """
@@ -266,6 +267,10 @@ class DepthEstimator:
         events = np.zeros(order.size, EVENT_DTYPE)
         events['t'] = np.round(t_us[ok][order]).astype(events['t'].dtype)
         events['x'], events['y'], events['p'] = x[order], y[order], 1
+        partial = self.open_time_map(0)
+        if partial is not None:     # the per-packet kernels too (depth_node's path)
+            partial.add(events)
+            self.depth_from_partial(partial)
         return self.depth_from_events(events, 0)
 
     def depth_from_events(self, events, origin_us, time_offset_us=0.0, power=1.0):
