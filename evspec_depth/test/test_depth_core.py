@@ -250,3 +250,6 @@ def test_config_errors_name_the_field():
         DepthConfig(time_statistic='median').validated()
     with pytest.raises(DepthConfigError, match='min_depth_m'):
         DepthConfig(min_depth_m=2.0, max_depth_m=1.0).validated()
+    for radius in (0, 11, 2.5):
+        with pytest.raises(DepthConfigError, match='envelope_radius_px'):
+            DepthConfig(envelope_radius_px=radius).validated()

@@ -62,7 +62,8 @@ def test_bright_surface_cannot_move_three_lines(estimator, backend):
     np.testing.assert_array_equal(line[flank], before[flank])
 
 
-def test_envelope_numpy_and_numba_agree(estimator):
+@pytest.mark.parametrize('radius', [3, 5])
+def test_envelope_numpy_and_numba_agree(estimator, radius):
     g = estimator.geometry
     rng = np.random.default_rng(3)
     line, depth, tmap, true, flank = _patch(g, 0.9, 28.0, 4)
@@ -74,8 +75,8 @@ def test_envelope_numpy_and_numba_agree(estimator):
     out = {}
     for backend, monotone in (('numpy', None), ('numba', None), ('numba_exact', 0)):
         lc, dc = line.copy(), depth.copy()
-        n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend[:5],
-                                 monotone=monotone)
+        n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, radius=radius,
+                                 backend=backend[:5], monotone=monotone)
         out[backend] = (n, lc, dc)
     for other in ('numba', 'numba_exact'):
         assert out['numpy'][0] == out[other][0] > 0
@@ -288,3 +289,21 @@ def test_float32_decode_gate_flags_are_conservative(calib, scene, distance_m):
     assert not np.any(exact_pass & (gate[v, u] == 0))
     # and the margin is tight: the flags skip most pixels the exact gate refuses
     assert np.count_nonzero(gate[v, u] == 0) > 0.5 * np.count_nonzero(~exact_pass)
+
+
+def test_the_pipeline_passes_its_envelope_radius(calib, monkeypatch):
+    """``envelope_radius_px`` reaches the envelope (default 3, the measured choice)."""
+    from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
+    seen = []
+    real = se.envelope_redecode
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get('radius'))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(se, 'envelope_redecode', spy)
+    assert DepthConfig().envelope_radius_px == 3
+    for radius in (1, 3, 6):
+        estimator = DepthEstimator(calib, DepthConfig(envelope_radius_px=radius))
+        estimator.warm_up()
+        assert seen[-1] == radius

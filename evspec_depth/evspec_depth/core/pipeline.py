@@ -90,9 +90,15 @@ class DepthConfig:
             'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
             'min_depth_m': (0.01, 100.0), 'max_depth_m': (0.02, 1000.0),
         }
+        counts = ('latency_block_px', 'latency_step', 'envelope_radius_px',
+                  'refine_half_window', 'refine_jump_lines', 'min_support')
         for name, (lo, hi) in checks.items():
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and lo <= value <= hi):
+            if name in counts and not (isinstance(value, (int, np.integer))
+                                       and not isinstance(value, bool)):
+                _fail(name, value, f'an integer in [{lo}, {hi}]')
+            if not (isinstance(value, (int, float, np.integer, np.floating))
+                    and lo <= value <= hi):
                 _fail(name, value, f'a number in [{lo}, {hi}]')
         if self.min_depth_m >= self.max_depth_m:
             _fail('min_depth_m', self.min_depth_m, f'< max_depth_m ({self.max_depth_m})')
