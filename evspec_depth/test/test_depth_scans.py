@@ -215,6 +215,51 @@ def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_fram
         np.testing.assert_array_equal(a, b)
 
 
+def test_rows_are_voted_as_they_complete_and_late_events_keep_them_exact(
+        calib, plane_frames):
+    """Check rows are voted during the scan and late events there keep the votes exact.
+
+    A row past its last possible line is voted before the close; a pixel firing after its
+    row was voted (a first time, or an earlier one) updates the votes on the spot.
+    """
+    from evspec_depth.core import latency_field as lf
+    from evspec_depth.core.backend import numba_kernels
+    from evspec_depth.core.pipeline import DepthEstimator
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    est = DepthEstimator(calib)
+    events = frames[0].events
+    origin = int(frames[0].triggers['t'][0])
+    done = np.isfinite(est.row_complete_us)
+    assert 0 < done.sum() < done.size and np.all(np.diff(est.row_complete_us[done]) >= 0)
+    # 1 ms packets in time order, then late events in the first rows (voted by then):
+    # one at a pixel without a time yet, one lowering a pixel's time
+    t_rel = events['t'] - events['t'][0]
+    cuts = np.searchsorted(t_rel, np.arange(1000, int(t_rel[-1]) + 1000, 1000))
+    partial = est.open_time_map(origin)
+    for chunk in np.split(events, cuts):
+        partial.add(chunk)
+    assert partial.voted_rows > 0
+    late = events[:2].copy()
+    first = partial.time_us
+    free = np.argwhere(~np.isfinite(first[:partial.voted_rows, ::4]))
+    had = np.argwhere(np.isfinite(first[:partial.voted_rows, ::4]))
+    (v0, u0), (v1, u1) = free[0] if free.size else had[-1], had[0]
+    late['x'] = [4 * u0, 4 * u1]
+    late['y'] = [v0, v1]
+    late['p'] = 1
+    late['t'] = [events['t'][-1], origin + int(first[v1, 4 * u1]) - 3]
+    partial.add(late)
+    whole = est.time_map(np.concatenate([events, late]), origin)
+    np.testing.assert_array_equal(partial.time_us, whole.time_us)
+    ref = lf.block_hough(whole.time_us, est.geometry, est.config.latency_block_px,
+                         row_step=est.config.latency_step, backend='numba')
+    for a, b in zip(partial.votes, ref):
+        np.testing.assert_array_equal(a, b)
+    assert partial.voted_rows == est.geometry.height
+
+
 def test_dropping_the_open_scans_partial_falls_back_to_the_whole_scan(calib, plane_frames):
     """A scan whose per-packet map was dropped mid-way gets the same depth from all events."""
     frames, _ = plane_frames

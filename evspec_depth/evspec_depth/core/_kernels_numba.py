@@ -111,14 +111,22 @@ def block_hough(tmap, phase_even, phase_odd, scan_start_us, line_period_us, bloc
     ``hist`` (blocks, nbins) float32, ``tsum`` (blocks) float64, ``tcount`` (blocks) int32
     are overwritten.
     """
-    height, width = tmap.shape
-    nbins = hist.shape[1]
-    period = 2.0 * line_period_us
-    inv_period = 1.0 / period
     hist[:, :] = 0.0
     tsum[:] = 0.0
     tcount[:] = 0
-    for v in range(height):
+    block_hough_rows(tmap, phase_even, phase_odd, scan_start_us, line_period_us, block, nbx,
+                     row_step, hist, tsum, tcount, 0, tmap.shape[0])
+
+
+@_jit
+def block_hough_rows(tmap, phase_even, phase_odd, scan_start_us, line_period_us, block, nbx,
+                     row_step, hist, tsum, tcount, row_from, row_to):
+    """Add the :func:`block_hough` votes of rows ``[row_from, row_to)`` (not zeroed)."""
+    width = tmap.shape[1]
+    nbins = hist.shape[1]
+    period = 2.0 * line_period_us
+    inv_period = 1.0 / period
+    for v in range(row_from, row_to):
         brow = (v // block) * nbx
         for u in range(0, width, row_step):
             tv = tmap[v, u]
@@ -1550,14 +1558,16 @@ def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b,
 @_jit
 def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, out_time,
                              phase_even, phase_odd, scan_start_us, line_period_us, block,
-                             nbx, row_step, hist, tsum, tcount):
-    """:func:`time_map_first_add` that also keeps the :func:`block_hough` votes current.
+                             nbx, row_step, hist, tsum, tcount, voted_rows):
+    """:func:`time_map_first_add` that keeps the votes of rows ``< voted_rows`` current.
 
-    When a voting pixel (every ``row_step``-th column) gets its time or an earlier one,
-    its old votes are taken back and the new ones added, so ``hist`` / ``tsum`` /
-    ``tcount`` equal :func:`block_hough` of the map at every moment — bit for bit: the
-    counts are small integers in float32 and ``tsum`` adds float32 times in float64,
-    exact in any order. Returns the counts of :func:`time_map_first_add`.
+    Those rows were voted already (:func:`block_hough_rows`); when a voting pixel there
+    (every ``row_step``-th column) gets its time or an earlier one, its old votes are
+    taken back and the new ones added, so ``hist`` / ``tsum`` / ``tcount`` equal
+    :func:`block_hough` of those rows at every moment — bit for bit: the counts are small
+    integers in float32 and ``tsum`` adds float32 times in float64, exact in any order.
+    Rows from ``voted_rows`` on are voted later, once. Returns the counts of
+    :func:`time_map_first_add`.
     """
     used = 0
     oob = 0
@@ -1570,6 +1580,7 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
     inv_period = 1.0 / (2.0 * line_period_us)
     step = np.uint64(row_step)
     blk = np.uint64(block)
+    voted = np.uint64(max(voted_rows, 0))
     for i in range(t.size):
         if p[i] == 0:
             continue
@@ -1590,7 +1601,7 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
             if fresh:
                 pixels += 1
             out_time[j] = rel
-            if xi % step == 0:
+            if yi < voted and xi % step == 0:
                 b = (yi // blk) * np.uint64(nbx) + xi // blk
                 pe = phase_even[yi, xi]
                 po = phase_odd[yi, xi]

@@ -148,9 +148,15 @@ class PartialTimeMap:
     """The ``first`` time map of one scan, updated as its packets arrive (numba path).
 
     ``time_us`` (H, W) float32 [µs since ``origin_us``] (NaN = none yet); counts as in
-    :class:`~.time_map.TimeMap`; ``votes``: the latency field's block votes of the map
-    so far (``block_hough``'s ``(hist, tsum, tcount)``, bit for bit); ``ms``: time spent
-    in :meth:`add` so far.
+    :class:`~.time_map.TimeMap`; :attr:`votes`: the latency field's block votes of the
+    map (``block_hough``'s ``(hist, tsum, tcount)``, bit for bit); ``ms``: time spent in
+    :meth:`add` so far.
+
+    The votes are counted row by row as rows complete: once the scan is past the last
+    line any depth in ``[min_depth_m, max_depth_m]`` could show a row (+ a latency
+    margin, ``DepthEstimator.row_complete_us``), the row is voted in one cache-friendly
+    pass, and a later event there (a very late pixel) updates its votes on the spot. At
+    the close only the rows still open are voted.
     """
 
     def __init__(self, estimator, origin_us):
@@ -162,33 +168,55 @@ class PartialTimeMap:
         self.time_us = self._flat.reshape(g.height, g.width)
         self.used = self.out_of_bounds = self.outside_window = self.pixels = 0
         self.ms = 0.0
-        # the latency field's block votes, kept current per packet (block_hough's layout)
+        # the latency field's block votes (block_hough's layout) of rows < voted_rows
         c = estimator.config
         self.block = int(c.latency_block_px)
         self.row_step = int(c.latency_step)
         nby, nbx = estimator.block_model.shape
         self._nbx = nbx
         self._geometry = g
-        self.votes = (np.zeros((nby * nbx, lf.HOUGH_BINS), np.float32),
-                      np.zeros(nby * nbx, np.float64), np.zeros(nby * nbx, np.int32))
+        self._row_complete_us = estimator.row_complete_us
+        self.voted_rows = 0
+        self._votes = (np.zeros((nby * nbx, lf.HOUGH_BINS), np.float32),
+                       np.zeros(nby * nbx, np.float64), np.zeros(nby * nbx, np.int32))
 
     def add(self, events):
-        """Fold a chunk of the scan's events (``EVENT_DTYPE``) into the map."""
+        """Fold a chunk of the scan's events (``EVENT_DTYPE``, time ordered) into the map."""
         if not events.size:
             return
         t0 = time.perf_counter()
         g = self._geometry
-        hist, tsum, tcount = self.votes
+        hist, tsum, tcount = self._votes
         used, oob, outside, pixels = numba_kernels().time_map_first_add_votes(
             events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
             self.window_us, self._width, self._height, self._flat, g.phase_even_us,
             g.phase_odd_us, g.scan_start_us, g.line_period_us, self.block, self._nbx,
-            self.row_step, hist, tsum, tcount)
+            self.row_step, hist, tsum, tcount, self.voted_rows)
         self.used += int(used)
         self.out_of_bounds += int(oob)
         self.outside_window += int(outside)
         self.pixels += int(pixels)
+        now_us = float(events['t'][-1] - self.origin_us)
+        done = int(np.searchsorted(self._row_complete_us, now_us, side='right'))
+        self._vote_rows(done)
         self.ms += 1e3 * (time.perf_counter() - t0)
+
+    def _vote_rows(self, rows):
+        if rows <= self.voted_rows:
+            return
+        g = self._geometry
+        hist, tsum, tcount = self._votes
+        numba_kernels().block_hough_rows(
+            self.time_us, g.phase_even_us, g.phase_odd_us, g.scan_start_us,
+            g.line_period_us, self.block, self._nbx, self.row_step, hist, tsum, tcount,
+            self.voted_rows, int(rows))
+        self.voted_rows = int(rows)
+
+    @property
+    def votes(self):
+        """Return the block votes of the whole map (voting the rows still open first)."""
+        self._vote_rows(self._height)
+        return self._votes
 
 
 class DepthEstimator:
@@ -211,6 +239,35 @@ class DepthEstimator:
         self._scratch = None
         self._uniform_starts = ln._uniform_starts(self.geometry)
         self._monotone = se.line_depth_monotonicity(self.geometry)
+        self.row_complete_us = self._row_completion_us()
+
+    ROW_LATENCY_MARGIN_US = 1000.0
+    """Latency allowed after a row's last possible line before its votes are counted [µs]
+    (a later event still counts: it updates the row's votes on the spot)."""
+
+    def _row_completion_us(self):
+        """Per row, when its events are in [µs after the origin] (H,), non-decreasing.
+
+        The last line any depth in ``[min_depth_m, max_depth_m]`` can show the row, its pass
+        and the latency margin; ``inf`` (voted at the close) for rows whose last line is
+        past the scan or unknown, and for every row when the line is not monotone in depth.
+        """
+        g = self.geometry
+        c = self.config
+        out = np.full(g.height, np.inf)
+        if self._monotone == 0:
+            return out
+        with np.errstate(invalid='ignore', divide='ignore'):
+            ends = [se.line_at_depth(g, np.full(g.shape, z)) for z in
+                    (c.min_depth_m, c.max_depth_m)]
+            last = np.max(np.stack(ends), axis=0)
+            row_last = np.max(np.where(np.isfinite(last), last, np.inf), axis=1)
+        nxt = np.ceil(row_last) + 1.0
+        ok = np.isfinite(nxt) & (nxt <= g.lines - 1)
+        k = np.maximum(nxt[ok], 0).astype(np.int64)
+        phase = np.maximum(g.phase_even_us.max(axis=1), g.phase_odd_us.max(axis=1))[ok]
+        out[ok] = g.line_start_us[k] + phase + self.ROW_LATENCY_MARGIN_US
+        return np.maximum.accumulate(out)
 
     def _buffers(self):
         """Scratch arrays of the numba path, allocated once and reused by every scan."""
