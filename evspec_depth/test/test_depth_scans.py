@@ -188,17 +188,28 @@ def test_time_map_built_per_packet_gives_the_same_depth(calib, plane_frames, use
             assert a.result.stats[key] == b.result.stats[key]
 
 
-def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_frames):
-    """Check the per-packet latency votes equal block_hough of the final map bit for bit."""
-    from evspec_depth.core import latency_field as lf
+def _first_plane_scan(calib, plane_frames):
+    """Return ``(estimator, events, origin_us)`` of the first plane frame (numba only)."""
     from evspec_depth.core.backend import numba_kernels
     from evspec_depth.core.pipeline import DepthEstimator
     if numba_kernels() is None:
         pytest.skip('numba not importable')
     frames, _ = plane_frames
-    est = DepthEstimator(calib)
-    events = frames[0].events
-    origin = int(frames[0].triggers['t'][0])
+    return DepthEstimator(calib), frames[0].events, int(frames[0].triggers['t'][0])
+
+
+def _assert_votes_of(partial, time_us, est):
+    """Assert the per-packet votes equal ``block_hough`` of ``time_us`` bit for bit."""
+    from evspec_depth.core import latency_field as lf
+    ref = lf.block_hough(time_us, est.geometry, est.config.latency_block_px,
+                         row_step=est.config.latency_step, backend='numba')
+    for a, b in zip(partial.votes, ref):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_frames):
+    """Check the per-packet latency votes equal block_hough of the final map bit for bit."""
+    est, events, origin = _first_plane_scan(calib, plane_frames)
     rng = np.random.default_rng(6)
     # duplicate a slice with later and earlier times: slots get lowered out of order
     extra = events[rng.integers(0, events.size, 5000)].copy()
@@ -209,10 +220,7 @@ def test_per_packet_votes_equal_block_hough_in_any_chunk_order(calib, plane_fram
         partial.add(chunk)
     whole = est.time_map(mixed, origin)
     np.testing.assert_array_equal(partial.time_us, whole.time_us)
-    ref = lf.block_hough(whole.time_us, est.geometry, est.config.latency_block_px,
-                         row_step=est.config.latency_step, backend='numba')
-    for a, b in zip(partial.votes, ref):
-        np.testing.assert_array_equal(a, b)
+    _assert_votes_of(partial, whole.time_us, est)
 
 
 def test_rows_are_voted_as_they_complete_and_late_events_keep_them_exact(
@@ -222,15 +230,7 @@ def test_rows_are_voted_as_they_complete_and_late_events_keep_them_exact(
     A row past its last possible line is voted before the close; a pixel firing after its
     row was voted (a first time, or an earlier one) updates the votes on the spot.
     """
-    from evspec_depth.core import latency_field as lf
-    from evspec_depth.core.backend import numba_kernels
-    from evspec_depth.core.pipeline import DepthEstimator
-    if numba_kernels() is None:
-        pytest.skip('numba not importable')
-    frames, _ = plane_frames
-    est = DepthEstimator(calib)
-    events = frames[0].events
-    origin = int(frames[0].triggers['t'][0])
+    est, events, origin = _first_plane_scan(calib, plane_frames)
     done = np.isfinite(est.row_complete_us)
     assert 0 < done.sum() < done.size and np.all(np.diff(est.row_complete_us[done]) >= 0)
     # 1 ms packets in time order, then late events in the first rows (voted by then):
@@ -253,10 +253,7 @@ def test_rows_are_voted_as_they_complete_and_late_events_keep_them_exact(
     partial.add(late)
     whole = est.time_map(np.concatenate([events, late]), origin)
     np.testing.assert_array_equal(partial.time_us, whole.time_us)
-    ref = lf.block_hough(whole.time_us, est.geometry, est.config.latency_block_px,
-                         row_step=est.config.latency_step, backend='numba')
-    for a, b in zip(partial.votes, ref):
-        np.testing.assert_array_equal(a, b)
+    _assert_votes_of(partial, whole.time_us, est)
     assert partial.voted_rows == est.geometry.height
 
 

@@ -792,6 +792,19 @@ def _pair_close(a, b, jump):
     return np.int32((a >= 0) & (b >= 0) & (d <= jump) & (d >= -jump))
 
 
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _row_moments(line, off_mask, j, u, s):
+    """Row ``j``'s terms of a column window's fit moments (0 when it is an off pixel).
+
+    ``(w, w·r, w·r², w·k, w·r·k)`` with ``r = j − s`` (rows from the run start), ``k`` the
+    integer line, ``w`` 1 or 0 — int64, so sums in any order are exact.
+    """
+    w = np.int64(1 - off_mask[j, u])
+    r = np.int64(j - s)
+    k = np.int64(line[j, u])
+    return w, w * r, w * r * r, w * k, w * r * k
+
+
 @_jit
 def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_centre,
                   line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
@@ -1002,20 +1015,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         hi = first
         while hi + 1 < min(first + half + 1, height) and run_start[hi + 1, u] == s:
             hi += 1
-        c = 0
-        m1 = 0
-        m2 = 0
-        mk = 0
-        mjk = 0
+        c = m1 = m2 = mk = mjk = 0
         for j in range(lo, hi + 1):
-            w = np.int64(1 - off_mask[j, u])
-            jr = np.int64(j - s)
-            kj = np.int64(line[j, u])
-            c += w
-            m1 += w * jr
-            m2 += w * jr * jr
-            mk += w * kj
-            mjk += w * jr * kj
+            dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
+            c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
         for v in range(first, e + 1):
             if done[v, u] == 0:
                 done[v, u] = 1
@@ -1034,26 +1037,13 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
             # slide to v + 1: row v − half leaves (once inside the run), row v + 1 + half
             # enters while the run reaches it
             if v - half >= s:
-                j = v - half
-                w = np.int64(1 - off_mask[j, u])
-                jr = np.int64(j - s)
-                kj = np.int64(line[j, u])
-                c -= w
-                m1 -= w * jr
-                m2 -= w * jr * jr
-                mk -= w * kj
-                mjk -= w * jr * kj
+                dc, d1, d2, dk, djk = _row_moments(line, off_mask, v - half, u, s)
+                c, m1, m2, mk, mjk = c - dc, m1 - d1, m2 - d2, mk - dk, mjk - djk
             j = v + 1 + half
             if hi == j - 1 and j < height and run_start[j, u] == s:
                 hi = j
-                w = np.int64(1 - off_mask[j, u])
-                jr = np.int64(j - s)
-                kj = np.int64(line[j, u])
-                c += w
-                m1 += w * jr
-                m2 += w * jr * jr
-                mk += w * kj
-                mjk += w * jr * kj
+                dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
+                c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
     return rejected, valid, nflag
