@@ -1676,7 +1676,10 @@ def _unwrap_block(value_mod, fixed_d2, tmean, pe, po, ray_a, ray_b, rx, ry, cx, 
                                   line_focal, alpha, beta)
         floor = _law_us(d2 / reflectance_max, law_offset, law_coeffs)
         m = max(math.ceil((floor - tolerance_us - value_mod) / period), 0.0)
-        latency = value_mod + m * period
+        trial = value_mod + m * period
+        if trial == latency or fixed_d2 >= 0.0:
+            return trial        # a second round would see the same distance: same answer
+        latency = trial
     return latency
 
 
