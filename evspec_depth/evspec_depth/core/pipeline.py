@@ -90,8 +90,7 @@ class DepthConfig:
             'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
             'min_depth_m': (0.01, 100.0), 'max_depth_m': (0.02, 1000.0),
         }
-        counts = ('latency_block_px', 'latency_step', 'envelope_radius_px',
-                  'refine_half_window', 'refine_jump_lines', 'min_support')
+        counts = {f.name for f in fields(self) if f.type is int}    # pixels, rows, lines
         for name, (lo, hi) in checks.items():
             value = getattr(self, name)
             if name in counts and not (isinstance(value, (int, np.integer))

@@ -34,6 +34,7 @@ def percentile(values, q):
 
 def add_depth_options(parser):
     """Add the DepthConfig options every tool shares."""
+    from evspec_depth.core.pipeline import DepthConfig
     from evspec_depth.core.time_map import TIME_STATISTICS
     parser.add_argument('--statistic', default='first', choices=TIME_STATISTICS,
                         help='per-pixel scan time from its ON events (default first)')
@@ -43,8 +44,9 @@ def add_depth_options(parser):
     parser.add_argument('--no-envelope', action='store_true',
                         help='no lower-envelope re-decode (faster; dark grazing flanks '
                              'stay lines too late)')
-    parser.add_argument('--envelope-radius-px', type=int, default=3,
-                        help='neighbourhood of the lower envelope [px] (default 3)')
+    radius = DepthConfig.envelope_radius_px
+    parser.add_argument('--envelope-radius-px', type=int, default=radius,
+                        help=f'neighbourhood of the lower envelope [px] (default {radius})')
     parser.add_argument('--no-layer-split', action='store_true',
                         help='one latency per block (faster; thin objects in front of a '
                              'wall get the wall\'s latency)')
@@ -60,7 +62,8 @@ def depth_config(args, **overrides):
     values = dict(time_statistic=args.statistic, refine=not args.no_refine,
                   outlier_filter=not args.no_outlier_filter,
                   envelope=not getattr(args, 'no_envelope', False),
-                  envelope_radius_px=getattr(args, 'envelope_radius_px', 3),
+                  envelope_radius_px=getattr(args, 'envelope_radius_px',
+                                             DepthConfig.envelope_radius_px),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   reflectance_max=args.reflectance_max, backend=args.backend)
     values.update(overrides)
