@@ -138,6 +138,20 @@ def test_block_resolution_numba_equals_numpy_bit_for_bit(calib, estimator, plane
     assert ambiguous_seen > 100
 
 
+@pytest.mark.parametrize('shape, block', [((480, 640), 16), ((100, 70), 8), ((37, 5), 12)])
+def test_block_upsampling_is_opencvs_bilinear_rule_on_both_backends(shape, block):
+    import cv2
+    cells = (-(-shape[0] // block), -(-shape[1] // block))
+    values = np.random.default_rng(2).uniform(0.0, 60.0, cells)
+    expected = cv2.resize(values.astype(np.float32), (cells[1] * block, cells[0] * block),
+                          interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+    got = [lf.upsample_blocks(values, shape, block, backend) for backend in BACKENDS]
+    np.testing.assert_array_equal(got[0], got[1])
+    assert got[0].shape == shape and got[0].dtype == np.float32
+    np.testing.assert_allclose(got[0], expected, rtol=0, atol=1e-4)
+    assert got[0][0, 0] == np.float32(values[0, 0])       # the edges hold the edge cells
+
+
 def test_latency_floor_picks_the_multiple_of_two_line_periods(calib):
     prior = lf.LatencyPrior(5.0, (2.0,), reflectance_max=1.0, tolerance_us=4.0)
     assert prior.floor_us(np.array(1.0)) == pytest.approx(7.0)

@@ -1798,3 +1798,38 @@ def block_inverse_reflectance(tmean, filled, latency, phase_even, phase_odd, ray
         inverse_current = max((lat - law_offset) / law_coeff, 0.0) \
             if lat > law_offset else 0.0
         out[b] = inverse_current / max(d2, 1e-6)
+
+
+@_jit
+def upsample_blocks(values, block, out):
+    """Bilinear upsampling of a block grid into ``out`` (H, W) float32 (numpy path's rule).
+
+    Block centres at ``b·block + (block − 1)/2`` px, edges held (OpenCV's ``INTER_LINEAR``
+    for an integer scale); weights and sums in float64, one rounding to float32.
+    """
+    nby, nbx = values.shape
+    height, width = out.shape
+    rows = np.empty((nby, width), np.float64)     # each block row upsampled along x
+    for x in range(width):
+        x0, x1, wx = _upsample_tap(x, block, nbx)
+        for by in range(nby):
+            rows[by, x] = values[by, x0] * (1.0 - wx) + values[by, x1] * wx
+    for y in range(height):
+        y0, y1, wy = _upsample_tap(y, block, nby)
+        top = rows[y0]
+        bottom = rows[y1]
+        for x in range(width):
+            out[y, x] = top[x] * (1.0 - wy) + bottom[x] * wy
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _upsample_tap(i, block, cells):
+    """Return ``(lower cell, upper cell, weight of the upper)`` of pixel ``i``."""
+    f = (i + 0.5) / block - 0.5
+    lo = int(np.floor(f))
+    w = f - lo
+    if lo < 0:
+        return 0, 0, 0.0
+    if lo >= cells - 1:
+        return cells - 1, cells - 1, 0.0
+    return lo, lo + 1, w

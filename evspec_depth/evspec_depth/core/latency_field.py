@@ -296,13 +296,36 @@ def _fill_missing(values):
     return out
 
 
-def upsample_blocks(block_values, shape, block):
-    """Bilinear upsampling of a block grid (block centres at ``b·block + block/2``)."""
-    import cv2
-    nby, nbx = block_values.shape
-    full = cv2.resize(block_values.astype(np.float32), (nbx * block, nby * block),
-                      interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(full[:shape[0], :shape[1]])
+def upsample_blocks(block_values, shape, block, backend=None):
+    """Bilinear upsampling of a block grid to ``shape`` (H, W) float32.
+
+    Block centres at ``b·block + (block − 1)/2`` px, the edge cells held beyond them
+    (OpenCV's ``INTER_LINEAR`` rule for an integer scale, written out: ``cv2.resize``
+    woke its thread pool on every scan, ≈ 1.6 ms of the scan's latency stage on these
+    2 vCPUs, and used the second core).
+    """
+    values = np.ascontiguousarray(block_values, np.float64)
+    out = np.empty(shape, np.float32)
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().upsample_blocks(values, int(block), out)
+        return out
+    y0, y1, wy = _upsample_taps(shape[0], block, values.shape[0])
+    x0, x1, wx = _upsample_taps(shape[1], block, values.shape[1])
+    top = values[y0][:, x0] * (1.0 - wx) + values[y0][:, x1] * wx
+    bottom = values[y1][:, x0] * (1.0 - wx) + values[y1][:, x1] * wx
+    out[:] = top * (1.0 - wy[:, None]) + bottom * wy[:, None]
+    return out
+
+
+def _upsample_taps(size, block, cells):
+    """Per pixel: lower cell, upper cell and the upper's weight (edges held)."""
+    f = (np.arange(size) + 0.5) / block - 0.5
+    lo = np.floor(f).astype(np.int64)
+    w = f - lo
+    low, high = lo < 0, lo >= cells - 1
+    lo = np.clip(lo, 0, cells - 1)
+    w[low | high] = 0.0
+    return lo, np.minimum(lo + 1, cells - 1), w
 
 
 def _peaks(hist, period, alias_ratio, backend=None):
@@ -489,12 +512,13 @@ def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
         neighbour_radius=neighbour_radius, time_offset_us=time_offset_us, backend=backend,
         block_time_us=tmean)
     filled = _fill_missing(latency)
-    field = upsample_blocks(filled, geometry.shape, block)
+    field = upsample_blocks(filled, geometry.shape, block, backend)
     inverse_reflectance = None
     if per_pixel and prior.has_law:
         # 1/q = (1/I) / d²: linear in the latency excess, so it interpolates like the field
         w = _block_inverse_reflectance(model, prior, tmean, filled, latency, backend)
-        inverse_reflectance = upsample_blocks(_fill_missing(w), geometry.shape, block)
+        inverse_reflectance = upsample_blocks(_fill_missing(w), geometry.shape, block,
+                                              backend)
     return LatencyField(field, latency, ambiguous, votes, block, inverse_reflectance)
 
 
