@@ -1179,6 +1179,62 @@ def _float32_at_most(z):
     return f
 
 
+DENSE_ROW_DIVISOR = 4
+"""An envelope row whose gate opens more than ``width / DENSE_ROW_DIVISOR`` pixels is
+screened first by :func:`_envelope_row_candidates` (vectorised); sparser rows go straight
+to the scalar loop, whose early exits skip the closed pixels without loading them."""
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centre,
+                             line_focal, alpha, beta, monotone, column_extreme, out):
+    """Flag (1) the pixels of interior row ``v`` that :func:`envelope_lines` must test.
+
+    A superset of those that pass its neighbour screen: a pixel there needs a decoded line
+    ≥ 1, a depth > 0 and, where the threshold depth ``z_thr`` is usable, an 8-neighbour
+    beyond it. Here the 3 × 3 maximum (monotone < 0; minimum when > 0) of the depth,
+    centre included, is compared with ``z_thr`` with ten times the scalar test's margin;
+    the edge columns are always flagged. Straight loops that LLVM vectorises.
+    """
+    width = line.shape[1]
+    up, row, down = depth[v - 1], depth[v], depth[v + 1]
+    if monotone < 0:
+        for u in range(width):
+            m = np.float32(-np.inf)
+            m = up[u] if up[u] > m else m
+            m = row[u] if row[u] > m else m
+            m = down[u] if down[u] > m else m
+            column_extreme[u] = m
+    else:
+        for u in range(width):
+            m = np.float32(np.inf)
+            m = up[u] if up[u] < m else m
+            m = row[u] if row[u] < m else m
+            m = down[u] if down[u] < m else m
+            column_extreme[u] = m
+    lines = line[v]
+    a_row, b_row = ray_a[v], ray_b[v]
+    for u in range(1, width - 1):
+        left, mid, right = column_extreme[u - 1], column_extreme[u], column_extreme[u + 1]
+        if monotone < 0:
+            e = left if left > mid else mid
+            e = right if right > e else e
+        else:
+            e = left if left < mid else mid
+            e = right if right < e else e
+        k = lines[u]
+        bt = (np.float64(k) - threshold - line_centre) / line_focal
+        z_thr = (alpha + beta * bt) / (np.float64(a_row[u]) + np.float64(b_row[u]) * bt)
+        usable = (z_thr > 0.0) & (z_thr < np.inf)
+        if monotone < 0:
+            beyond = np.float64(e) >= z_thr * (1.0 - 1e-5)
+        else:
+            beyond = np.float64(e) <= z_thr * (1.0 + 1e-5)
+        out[u] = np.uint8((k >= 1) & (row[u] > 0) & (beyond | ~usable))
+    out[0] = 1
+    out[width - 1] = 1
+
+
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
@@ -1208,8 +1264,29 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     gated = gate.size > 0
     track = suspects.size > 0
     clear = track and clear_suspects
+    candidate = np.ones(width, np.uint8)
+    column_extreme = np.empty(width, np.float32)
     for v in range(height):
+        opened = width
+        if gated:
+            opened = 0
+            for u in range(width):
+                opened += np.int32(gate[v, u])
+            if opened == 0:
+                continue
+        dense = (monotone != 0 and 0 < v < height - 1
+                 and opened * DENSE_ROW_DIVISOR > width)
+        if dense:
+            _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centre,
+                                     line_focal, alpha, beta, monotone, column_extreme,
+                                     candidate)
+            if clear:
+                for u in range(width):
+                    if not gated or gate[v, u]:
+                        suspects[v, u] = 0
         for u in range(width):
+            if dense and candidate[u] == 0:
+                continue
             if gated and gate[v, u] == 0:
                 continue
             if clear:
