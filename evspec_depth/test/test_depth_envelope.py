@@ -307,3 +307,42 @@ def test_the_pipeline_passes_its_envelope_radius(calib, monkeypatch):
         estimator = DepthEstimator(calib, DepthConfig(envelope_radius_px=radius))
         estimator.warm_up()
         assert seen[-1] == radius
+
+
+def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib):
+    """The vectorised row screen is a superset of the scalar neighbour test, and selective."""
+    from evspec_depth.core.pipeline import DepthEstimator
+    from evspec_driver.core.virtual_rig import VirtualRig
+    kernels = _numba_or_skip()
+    rig = VirtualRig('branch', 'portable', seed=0, scene_params={'distance_m': 1.0},
+                     encode=False)
+    frame = rig.frame()
+    est = DepthEstimator(calib)
+    res = est.depth_from_events(frame.events, int(frame.triggers['t'][0]))
+    g = est.geometry
+    line, depth = res.line_integer, est._buffers()['depth0']     # integer lines, their depths
+    assert se.line_depth_monotonicity(g) == -1
+    h, w = line.shape
+    bt = (line.astype(np.float64) - se.THRESHOLD_LINES - g.line_centre) / g.line_focal
+    with np.errstate(invalid='ignore', divide='ignore'):
+        z_thr = (g.coef_alpha + g.coef_beta * bt) / (g.ray_a + g.ray_b * bt)
+    pad = np.pad(depth.astype(np.float64), 1, constant_values=np.nan)
+    beyond = np.zeros((h, w), bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv or du:
+                with np.errstate(invalid='ignore'):
+                    beyond |= pad[1 + dv:1 + dv + h, 1 + du:1 + du + w] >= z_thr * (1 - 1e-6)
+    usable = (z_thr > 0) & np.isfinite(z_thr)
+    keep = (line >= 1) & (depth > 0) & (beyond | ~usable)
+    flags = np.zeros(w, np.uint8)
+    extreme = np.empty(w, np.float32)
+    flagged = needed = 0
+    for v in range(1, h - 1):
+        kernels._envelope_row_candidates(line, depth, v, se.THRESHOLD_LINES, g.ray_a, g.ray_b,
+                                         g.line_centre, g.line_focal, g.coef_alpha,
+                                         g.coef_beta, -1, extreme, flags)
+        assert np.all(flags[1:-1][keep[v, 1:-1]] == 1), f'row {v}'
+        flagged += int(flags[1:-1].sum())
+        needed += int(keep[v, 1:-1].sum())
+    assert 0 < needed <= flagged <= 2 * needed      # and it screens (5 745 of 302 k here)
