@@ -1183,6 +1183,8 @@ DENSE_ROW_DIVISOR = 4
 """An envelope row whose gate opens more than ``width / DENSE_ROW_DIVISOR`` pixels is
 screened first by :func:`_envelope_row_candidates` (vectorised); sparser rows go straight
 to the scalar loop, whose early exits skip the closed pixels without loading them."""
+SCREEN_MARGIN = 1e-4
+"""Relative margin of the dense-row screen's float32 threshold depth."""
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
@@ -1193,8 +1195,10 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
     A superset of those that pass its neighbour screen: a pixel there needs a decoded line
     ≥ 1, a depth > 0 and, where the threshold depth ``z_thr`` is usable, an 8-neighbour
     beyond it. Here the 3 × 3 maximum (monotone < 0; minimum when > 0) of the depth,
-    centre included, is compared with ``z_thr`` with ten times the scalar test's margin;
-    the edge columns are always flagged. Straight loops that LLVM vectorises.
+    centre included, is compared with ``z_thr`` computed in float32 (eight AVX2 lanes) with
+    a relative margin of ``SCREEN_MARGIN`` (the float32 formula is off by a few 1e-7;
+    the scalar test's own margin is 1e-6); the edge columns are always flagged. Straight
+    loops that LLVM vectorises.
     """
     width = line.shape[1]
     up, row, down = depth[v - 1], depth[v], depth[v + 1]
@@ -1214,6 +1218,10 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             column_extreme[u] = m
     lines = line[v]
     a_row, b_row = ray_a[v], ray_b[v]
+    f32 = np.float32
+    thr32 = f32(threshold + line_centre)
+    inv_focal32, alpha32, beta32 = f32(1.0 / line_focal), f32(alpha), f32(beta)
+    low32, high32 = f32(1.0 - SCREEN_MARGIN), f32(1.0 + SCREEN_MARGIN)
     for u in range(1, width - 1):
         left, mid, right = column_extreme[u - 1], column_extreme[u], column_extreme[u + 1]
         if monotone < 0:
@@ -1223,13 +1231,13 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             e = left if left < mid else mid
             e = right if right < e else e
         k = lines[u]
-        bt = (np.float64(k) - threshold - line_centre) / line_focal
-        z_thr = (alpha + beta * bt) / (np.float64(a_row[u]) + np.float64(b_row[u]) * bt)
+        bt = (np.float32(k) - thr32) * inv_focal32
+        z_thr = (alpha32 + beta32 * bt) / (a_row[u] + b_row[u] * bt)
         usable = (z_thr > 0.0) & (z_thr < np.inf)
         if monotone < 0:
-            beyond = np.float64(e) >= z_thr * (1.0 - 1e-5)
+            beyond = e >= z_thr * low32
         else:
-            beyond = np.float64(e) <= z_thr * (1.0 + 1e-5)
+            beyond = e <= z_thr * high32
         out[u] = np.uint8((k >= 1) & (row[u] > 0) & (beyond | ~usable))
     out[0] = 1
     out[width - 1] = 1
