@@ -16,6 +16,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
+from evspec_driver.core.memory import retain_freed_memory
+
 
 def declare_int(node, name, default, lo, hi, description, read_only=False, step=1):
     """Declare an integer parameter with an integer-range descriptor; return its value."""
@@ -140,6 +142,8 @@ def run_node(node_factory, args=None, program=None):
     """
     # A crash in native code (DDS, OpenCV, numba) prints every thread's Python stack.
     faulthandler.enable()
+    # per-scan megabyte buffers reuse freed heap instead of faulting in fresh pages
+    retain_freed_memory()
     rclpy.init(args=args)
     # The executor exists before the node logs "ready": a Ctrl-C right after "ready" that
     # landed inside rclpy.spin's lazy executor construction left a half-built executor

@@ -22,7 +22,10 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   ``--rate`` slows the virtual rig when the machine cannot sustain 60 scans/s.
 
 Runs on one core: numba kernels are single threaded and the BLAS / OpenMP pools are pinned
-to one thread. The last stdout line is the JSON.
+to one thread. Like the nodes' ``main``, the bench keeps freed heap memory in the process
+(``evspec_driver.core.memory``: no page faults for each scan's fresh megabyte buffers);
+``--default-malloc`` measures glibc's defaults instead, here and in the driver process.
+The last stdout line is the JSON.
 """
 
 import argparse
@@ -39,6 +42,7 @@ import numpy as np  # noqa: E402
 
 from evspec_depth.tools.common import (add_depth_options, depth_config, fail,  # noqa: E402
                                        percentile, print_json)
+from evspec_driver.core import memory  # noqa: E402
 
 
 def build_parser():
@@ -73,6 +77,10 @@ def build_parser():
     parser.add_argument('--bag-frames', type=int, default=60,
                         help='live part with --live-source bag: scans recorded (looped)')
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
+    parser.add_argument('--default-malloc', action='store_true',
+                        help="keep glibc's mmap / trim thresholds (freed megabyte buffers go "
+                             'back to the kernel; every scan faults fresh pages in), here '
+                             'and in the driver process')
     add_depth_options(parser)
     return parser
 
@@ -324,6 +332,9 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     if args.quick:
         args.frames, args.warmup, args.no_latency = 5, 1, True
+    if args.default_malloc:
+        os.environ[memory.DEFAULT_MALLOC_ENV] = '1'     # inherited by the driver process
+    retained = memory.retain_freed_memory()
     try:
         from evspec_depth.core.pipeline import DepthEstimator
         estimator = DepthEstimator(args.calib, depth_config(args))
@@ -331,7 +342,8 @@ def main(argv=None):
                          args.seed)
         payload = bench_scans(estimator, scans, args.warmup, args.repeats)
         payload.update(scene=args.scene, distance_m=args.distance_m,
-                       backend=estimator.backend, cpu_count=os.cpu_count(),
+                       backend=estimator.backend, retained_freed_memory=retained,
+                       cpu_count=os.cpu_count(),
                        load_average=list(os.getloadavg()))
         if not args.no_latency:
             if args.live_source == 'bag' and args.one_process:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from evspec_depth.tools.common import add_depth_options, depth_config, fail, print_json
+from evspec_driver.core import memory
 
 
 def build_parser():
@@ -112,6 +113,7 @@ def run(args):
 def main(argv=None):
     """Entry point of ``ros2 run evspec_depth depth_offline``."""
     args = build_parser().parse_args(argv)
+    memory.retain_freed_memory()        # as the nodes: each scan's buffers reuse the heap
     t0 = time.perf_counter()
     try:
         payload = run(args)

@@ -1,0 +1,48 @@
+"""retain_freed_memory: freed megabyte buffers are reused instead of faulted in again."""
+
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+PROBE = '''
+import resource
+import numpy as np
+from evspec_driver.core.memory import retain_freed_memory
+applied = retain_freed_memory()
+assert retain_freed_memory() == applied          # idempotent
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+warm = [np.ones(1 << 20, np.float32) for _ in range(2)]
+del warm
+before = faults()
+for _ in range(20):                # two 4 MB buffers per "scan", freed at its end
+    a = np.ones(1 << 20, np.float32)
+    b = np.ones(1 << 20, np.float32)
+    del a, b
+print(int(applied), faults() - before)
+'''
+
+
+def _probe(default_malloc):
+    env = dict(os.environ)
+    env.pop('EVSPEC_DEFAULT_MALLOC', None)
+    if default_malloc:
+        env['EVSPEC_DEFAULT_MALLOC'] = '1'
+    out = subprocess.run([sys.executable, '-c', PROBE], env=env, capture_output=True,
+                         text=True, timeout=60, check=True)
+    applied, faults = out.stdout.split()
+    return applied == '1', int(faults)
+
+
+@pytest.mark.skipif(platform.system() != 'Linux' or platform.libc_ver()[0] != 'glibc',
+                    reason='mallopt thresholds are glibc behaviour')
+def test_freed_buffers_are_reused_instead_of_faulted_in_again():
+    applied, faults = _probe(default_malloc=False)
+    default_applied, default_faults = _probe(default_malloc=True)
+    assert applied and not default_applied
+    pages = 20 * 2 * (4 << 20) // 4096
+    assert default_faults > pages // 4       # glibc's defaults: fresh pages every time
+    assert faults < pages // 50              # kept: the same pages again
