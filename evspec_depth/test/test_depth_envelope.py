@@ -309,8 +309,13 @@ def test_the_pipeline_passes_its_envelope_radius(calib, monkeypatch):
         assert seen[-1] == radius
 
 
-def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib):
-    """The vectorised row screen is a superset of the scalar neighbour test, and selective."""
+@pytest.mark.parametrize('monotone', [-1, 1])
+def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monotone):
+    """The vectorised row screen is a superset of the scalar neighbour test, and selective.
+
+    The portable rig's line falls with depth (−1); the rising case (+1: a 3 × 3 minimum,
+    neighbours nearer than the threshold depth) is checked on the same maps.
+    """
     from evspec_depth.core.pipeline import DepthEstimator
     from evspec_driver.core.virtual_rig import VirtualRig
     kernels = _numba_or_skip()
@@ -331,8 +336,10 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib):
     for dv in (-1, 0, 1):
         for du in (-1, 0, 1):
             if dv or du:
+                near = pad[1 + dv:1 + dv + h, 1 + du:1 + du + w]
                 with np.errstate(invalid='ignore'):
-                    beyond |= pad[1 + dv:1 + dv + h, 1 + du:1 + du + w] >= z_thr * (1 - 1e-6)
+                    beyond |= (near >= z_thr * (1 - 1e-6)) if monotone < 0 else \
+                        (near <= z_thr * (1 + 1e-6))
     usable = (z_thr > 0) & np.isfinite(z_thr)
     keep = (line >= 1) & (depth > 0) & (beyond | ~usable)
     flags = np.zeros(w, np.uint8)
@@ -341,8 +348,10 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib):
     for v in range(1, h - 1):
         kernels._envelope_row_candidates(line, depth, v, se.THRESHOLD_LINES, g.ray_a, g.ray_b,
                                          g.line_centre, g.line_focal, g.coef_alpha,
-                                         g.coef_beta, -1, extreme, flags)
+                                         g.coef_beta, monotone, extreme, flags)
         assert np.all(flags[1:-1][keep[v, 1:-1]] == 1), f'row {v}'
         flagged += int(flags[1:-1].sum())
         needed += int(keep[v, 1:-1].sum())
-    assert 0 < needed <= flagged <= 2 * needed      # and it screens (5 745 of 302 k here)
+    assert 0 < needed <= flagged
+    if monotone < 0:
+        assert flagged <= 2 * needed        # and it screens (5 745 of 302 k here)
