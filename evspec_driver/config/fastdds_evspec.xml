@@ -7,6 +7,12 @@
   bag_record at the live rate). A 16 MiB segment (~250 ms of packets) and a deep port
   queue absorb that; it stays small enough for a container's 64 MB /dev/shm.
   UDP is restricted to the loopback interface: DDS traffic can never reach the LAN.
+  Readers: Fast DDS caps a DataReader at 5000 held samples whatever the ROS depth asks
+  (measured: 9000 packets published into the recorder's depth-20000 subscription while it
+  did not spin, 5000 recorded), so a recorder could absorb only 5 s of 1 ms packets and a
+  10x burst on a slow machine lost packets. The default reader profile lifts the cap to
+  20 000; KEEP_LAST depth still bounds every ordinary subscription (10 or so), and
+  samples are allocated on demand.
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
@@ -27,6 +33,16 @@
         <receiveBufferSize>8388608</receiveBufferSize>
       </transport_descriptor>
     </transport_descriptors>
+    <data_reader profile_name="evspec_reader" is_default_profile="true">
+      <topic>
+        <resourceLimitsQos>
+          <max_samples>20000</max_samples>
+          <max_instances>1</max_instances>
+          <max_samples_per_instance>20000</max_samples_per_instance>
+          <allocated_samples>100</allocated_samples>
+        </resourceLimitsQos>
+      </topic>
+    </data_reader>
     <participant profile_name="evspec_participant" is_default_profile="true">
       <rtps>
         <userTransports>

@@ -56,7 +56,9 @@ class BagRecorder(Node):
     so bursts are not dropped by the recorder. The first publisher's offered QoS is written
     to the bag, so replay offers the same. Memory is bounded by ``queue_depth`` messages per
     topic (the DDS reader queue that absorbs bursts: 20 000 x 1 ms packets is 20 s of
-    nominal traffic, or a 1 s burst at 10x and more).
+    nominal traffic, or a 1 s burst at 10x and more). Fast DDS holds at most 5000 samples
+    per reader unless its profile says more: ``config/fastdds_evspec.xml`` (env.sh
+    exports it) lifts that to 20 000; without it a reader keeps 5000.
     """
 
     def __init__(self, bag_path, topics, queue_depth=20000, **kwargs):
