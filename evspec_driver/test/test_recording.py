@@ -76,6 +76,26 @@ def test_recorded_bag_holds_every_packet_with_identical_bytes_also_under_burst(r
     assert _digests_in_bag(tmp_path / 'bag') == sent
 
 
+def test_recorder_queue_holds_more_than_fast_dds_default_5000_samples(ros, tmp_path):
+    """9 000 packets published while the recorder does not spin: all 9 000 recorded.
+
+    Fast DDS keeps at most 5 000 samples per reader unless the profile
+    (config/fastdds_evspec.xml) lifts it; the recorder's burst queue relies on that.
+    """
+    talker = ros.add(Node('talker', context=ros.context))
+    publisher = talker.create_publisher(EventPacket, 'events', events_qos(100))
+    recorder = ros.add(BagRecorder(tmp_path / 'bag', ['events'], context=ros.context))
+    assert ros.spin_until(lambda: not recorder.pending_topics, 10.0)
+    ros.spin_until(lambda: False, 0.2)          # the subscription matched both ways
+    payload = bytes(4000)
+    for seq in range(9000):
+        msg = EventPacket(encoding='evt3', seq=seq, width=640, height=480)
+        set_packet_bytes(msg, payload)
+        publisher.publish(msg)
+    assert ros.spin_until(lambda: recorder.counts.get('/events', 0) >= 9000, 20.0)
+    assert recorder.close() == {'/events': 9000}
+
+
 def test_bag_type_hashes_match_the_installed_interfaces():
     from ament_index_python.packages import get_package_share_directory
     share = get_package_share_directory('evspec_msgs')
