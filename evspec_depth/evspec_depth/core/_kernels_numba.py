@@ -1257,8 +1257,11 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
     each neighbour's depth with the depth at which the line would be ``threshold`` lower
     (one compare instead of a division) and evaluates the exact test only near it — the
-    same result. ``gate`` (H, W) uint8 (size 0 = none): pixels at 0 cannot pass the
-    latency-law gate (flags of :func:`decode_lines_split`) and are skipped unread.
+    same result; a row whose gate opens more than ``width / DENSE_ROW_DIVISOR`` pixels
+    is first screened by :func:`_envelope_row_candidates` (a vectorised superset of that
+    neighbour test), and only its flagged pixels are visited. ``gate`` (H, W) uint8
+    (size 0 = none): pixels at 0 cannot pass the latency-law gate (flags of
+    :func:`decode_lines_split`) and are skipped unread.
     ``suspects`` (H, W) uint8 (size 0 = none): set to 1 at the pixels this pass finds
     suspect and, with ``clear_suspects`` (else it must be zero on entry), to 0 at the
     others it visits (not written where skipped: :func:`envelope_region` of the next

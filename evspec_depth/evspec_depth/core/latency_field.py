@@ -301,8 +301,8 @@ def upsample_blocks(block_values, shape, block, backend=None):
 
     Block centres at ``b·block + (block − 1)/2`` px, the edge cells held beyond them
     (OpenCV's ``INTER_LINEAR`` rule for an integer scale, written out: ``cv2.resize``
-    woke its thread pool on every scan, ≈ 1.6 ms of the scan's latency stage on these
-    2 vCPUs, and used the second core).
+    woke its thread pool on every scan — 0.1 to 1.6 ms of the latency stage on these
+    2 vCPUs, depending on the host's load — and used the second core).
     """
     values = np.ascontiguousarray(block_values, np.float64)
     out = np.empty(shape, np.float32)
