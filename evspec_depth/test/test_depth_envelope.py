@@ -355,3 +355,61 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     assert 0 < needed <= flagged
     if monotone < 0:
         assert flagged <= 2 * needed        # and it screens (5 745 of 302 k here)
+
+
+def _reference_line(k, depths, rank, li, threshold, a, b, g, monotone):
+    """Return the envelope's reference as the kernel computed it before (select the depth)."""
+    work = depths.copy()
+    m = work.size
+    z = k._kth_smallest(work, m, m - 1 - rank if monotone < 0 else rank)
+    ref = k._line_at_depth(float(z), a, b, g.line_centre, g.line_focal, g.coef_alpha,
+                           g.coef_beta)
+    if not li - ref > threshold:
+        return k.NO_LINE
+    return int(np.floor(ref + 0.5))
+
+
+def test_counted_reference_line_equals_selecting_the_depth(estimator):
+    """Counting over the stored lines gives the selected depth's move and rounded line.
+
+    Windows of the portable rig's pixels with distinct and tied depths, spans of rounded
+    lines below and above ``COUNTED_SPAN`` (the selection fallback), first, middle and
+    last rank.
+    """
+    k = _numba_or_skip()
+    g = estimator.geometry
+    monotone = se.line_depth_monotonicity(g)
+    assert monotone != 0
+    rng = np.random.default_rng(21)
+    rounded = np.empty(64)
+    counts = np.zeros(k.COUNTED_SPAN, np.int32)
+    checked = moved = wide = 0
+    for trial in range(400):
+        v, u = int(rng.integers(0, g.height)), int(rng.integers(0, g.width))
+        a, b = float(g.ray_a[v, u]), float(g.ray_b[v, u])
+        z0 = rng.uniform(0.3, 2.5)
+        spread = (0.002, 0.03, 0.3, 0.9)[trial % 4]
+        m = int(rng.integers(1, 50))
+        depths = (z0 * (1.0 + spread * rng.uniform(-1, 1, m))).astype(np.float32)
+        if trial % 5 == 0:
+            depths = np.round(depths * 200) / 200          # ties
+        depths = depths.astype(np.float32)
+        li = float(np.floor(k._line_at_depth(float(depths.min() if monotone > 0
+                                                   else depths.max()), a, b,
+                                             g.line_centre, g.line_focal, g.coef_alpha,
+                                             g.coef_beta)) + rng.integers(0, 8))
+        lines = [k._line_at_depth(float(z), a, b, g.line_centre, g.line_focal,
+                                  g.coef_alpha, g.coef_beta) for z in depths]
+        wide += np.ptp(np.floor(np.array(lines) + 0.5)) >= k.COUNTED_SPAN
+        for rank in sorted({0, m // 3, m - 1}):
+            want = _reference_line(k, depths, rank, li, se.THRESHOLD_LINES, a, b, g,
+                                   monotone)
+            got = k._envelope_counted_line(depths.copy(), m, rank, li, se.THRESHOLD_LINES,
+                                           a, b, g.line_centre, g.line_focal, g.coef_alpha,
+                                           g.coef_beta, rounded, counts)
+            assert got == want, (trial, rank)
+            assert not counts.any()                           # scratch left zero
+            checked += 1
+            moved += want != k.NO_LINE
+    assert checked > 900 and 100 < moved < checked    # both answers, many times
+    assert wide > 10                                  # the selection fallback too

@@ -1179,6 +1179,58 @@ def _float32_at_most(z):
     return f
 
 
+NO_LINE = -(1 << 40)
+""":func:`_envelope_counted_line`'s answer when the reference is not below the threshold."""
+COUNTED_SPAN = 64
+"""Widest range of rounded candidate lines counted in a histogram (wider: a selection)."""
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _envelope_counted_line(depths, m, rank, li, threshold, a, b, line_centre, line_focal,
+                           alpha, beta, rounded, counts):
+    """Return the rounded reference line of an envelope window, or :data:`NO_LINE`.
+
+    The reference ``ref`` is the ``rank``-th smallest (0-based) of the lines
+    ``c_j = _line_at_depth(depths[j])`` of the ``m`` stored depths; the pixel moves when
+    ``li − ref > threshold``, to ``floor(ref + 0.5)``. The computed line is strictly
+    monotone in the depth (distinct float32 depths are ≥ 6e-8 apart, their lines ≥ 1e-6
+    lines, the rounding ≈ 1e-13) and both ``li − c > threshold`` and ``floor(c + 0.5)``
+    are monotone in ``c``, so order statistics pass through them: the move test is "at
+    least ``rank + 1`` lines pass it" and the new line is the ``rank``-th smallest
+    rounded line — the same numbers as selecting the depth first, from one vectorised
+    loop and a histogram of the few rounded lines (``rounded`` (≥ m,) float64 and
+    ``counts`` (``COUNTED_SPAN``,) int32 zeros, left zero, are scratch).
+    """
+    passing = 0
+    low = np.inf
+    high = -np.inf
+    for j in range(m):
+        c = _line_at_depth(np.float64(depths[j]), a, b, line_centre, line_focal, alpha,
+                           beta)
+        passing += np.int64(li - c > threshold)
+        r = np.floor(c + 0.5)
+        rounded[j] = r
+        low = min(low, r)
+        high = max(high, r)
+    if passing <= rank:
+        return NO_LINE
+    if not high - low < COUNTED_SPAN:
+        return np.int64(_kth_smallest(rounded, m, rank))
+    base = np.int64(low)
+    for j in range(m):
+        counts[np.int64(rounded[j]) - base] += 1
+    seen = 0
+    answer = base
+    for i in range(COUNTED_SPAN):
+        seen += counts[i]
+        if seen > rank:
+            answer = base + i
+            break
+    for j in range(m):
+        counts[np.int64(rounded[j]) - base] = 0
+    return answer
+
+
 DENSE_ROW_DIVISOR = 4
 """An envelope row whose gate opens more than ``width / DENSE_ROW_DIVISOR`` pixels is
 screened first by :func:`_envelope_row_candidates` (vectorised); sparser rows go straight
@@ -1277,6 +1329,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     clear = track and clear_suspects
     candidate = np.ones(width, np.uint8)
     column_extreme = np.empty(width, np.float32)
+    rounded_counts = np.zeros(COUNTED_SPAN, np.int32)
     for v in range(height):
         opened = width
         if gated:
@@ -1368,8 +1421,9 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                 suspects[v, u] = 1
             # the window's candidates: with a monotone law the line at z_j orders like
             # z_j (distinct float32 depths are ≥ 6e-8 apart, their lines ≥ 1e-6 lines,
-            # the rounding ≈ 1e-13), so the quantile's depth is selected and one line
-            # computed; else every candidate line
+            # the rounding ≈ 1e-13), so only the depths that may lie below the threshold
+            # are stored and their lines counted (_envelope_counted_line); else every
+            # candidate line, selected
             n = 0
             maybe_below = 0     # candidates that may lie more than threshold below li
             if monotone != 0:
@@ -1410,24 +1464,29 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
             rank = int(math.floor(quantile * (n - 1)))
             if monotone != 0 and use_thr and maybe_below <= rank:
                 continue    # the reference (rank-th lowest line) is surely not that low
-            m = maybe_below     # monotone: the stored candidates (all when not use_thr)
-            if monotone < 0:        # the lowest lines at the largest depths
-                ref = _line_at_depth(np.float64(_kth_smallest(buf32, m, m - 1 - rank)), a, b,
-                                     line_centre, line_focal, alpha, beta)
-            elif monotone > 0:
-                ref = _line_at_depth(np.float64(_kth_smallest(buf32, m, rank)), a, b,
-                                     line_centre, line_focal, alpha, beta)
+            if monotone != 0:
+                # the reference is the rank-th smallest line of the m stored depths (all
+                # the lowest lines); the computed line is strictly monotone in the depth
+                # and both tests below are monotone in the line, so they are decided by
+                # counting over the stored lines, without selecting the depth
+                lowest = _envelope_counted_line(buf32, maybe_below, rank, li, threshold, a,
+                                                b, line_centre, line_focal, alpha, beta,
+                                                buf, rounded_counts)
+                if lowest == NO_LINE:
+                    continue
+                new = int(min(max(lowest, 0), lines - 1))
             else:
                 ref = _kth_smallest(buf, n, rank)
-            if li - ref > threshold:
+                if not li - ref > threshold:
+                    continue
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
-                pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
-                excess_new = t - (line_start[new] + pn) - law_offset
-                if excess_now > 0 and excess_new * cos_min <= excess_now:
-                    moves[changed, 0] = v
-                    moves[changed, 1] = u
-                    moves[changed, 2] = new
-                    changed += 1
+            pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
+            excess_new = t - (line_start[new] + pn) - law_offset
+            if excess_now > 0 and excess_new * cos_min <= excess_now:
+                moves[changed, 0] = v
+                moves[changed, 1] = u
+                moves[changed, 2] = new
+                changed += 1
     return changed
 
 
