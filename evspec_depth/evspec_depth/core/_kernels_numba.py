@@ -1027,6 +1027,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     # moments slid down the column (one row in, one out: exact, any order). A pixel's
     # refit depends only on its run and the off flags, so each is done once.
     done = np.zeros((height if nflag else 0, width), np.uint8)
+    # per column, where the last refit stopped: the next row, its run and the window
+    # moments slid there (flags come in row order, so a column's next flag in the same
+    # run resumes the slide instead of summing its window again: the same integers)
+    resume_row = np.full(width if nflag else 0, -1, np.int64)
+    resume_run = np.full(width if nflag else 0, -1, np.int64)
+    resume = np.zeros((width if nflag else 0, 6), np.int64)   # c, m1, m2, mk, mjk, hi
     for i in range(nflag):
         v0 = flagged[i, 0]
         u = flagged[i, 1]
@@ -1035,14 +1041,19 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         while e + 1 < min(v0 + half + 1, height) and run_start[e + 1, u] == s:
             e += 1
         first = max(v0 - half, s)
-        lo = max(first - half, s)
-        hi = first
-        while hi + 1 < min(first + half + 1, height) and run_start[hi + 1, u] == s:
-            hi += 1
-        c = m1 = m2 = mk = mjk = 0
-        for j in range(lo, hi + 1):
-            dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
-            c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
+        if resume_run[u] == s and first <= resume_row[u] <= e + 1:
+            first = resume_row[u]
+            c, m1, m2, mk, mjk, hi = (resume[u, 0], resume[u, 1], resume[u, 2],
+                                      resume[u, 3], resume[u, 4], resume[u, 5])
+        else:
+            lo = max(first - half, s)
+            hi = first
+            while hi + 1 < min(first + half + 1, height) and run_start[hi + 1, u] == s:
+                hi += 1
+            c = m1 = m2 = mk = mjk = 0
+            for j in range(lo, hi + 1):
+                dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
+                c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
         for v in range(first, e + 1):
             if done[v, u] == 0:
                 done[v, u] = 1
@@ -1068,6 +1079,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 hi = j
                 dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
                 c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
+        resume_row[u] = e + 1
+        resume_run[u] = s
+        resume[u, 0], resume[u, 1], resume[u, 2] = c, m1, m2
+        resume[u, 3], resume[u, 4], resume[u, 5] = mk, mjk, hi
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
     return rejected, valid, nflag
