@@ -878,18 +878,13 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 else:
                     for u in range(width):
                         window_sum[u] += max(line[r, u], 0)
+                # (row -1 is the ring's last row, still zero when r = 0)
                 now, before = r % ring, (r - 1) % ring
                 rr = np.int64(r)
-                if r == 0:
-                    for u in range(width):
-                        k = np.int64(line[0, u])
-                        prefix_k[now, u] = k
-                        prefix_jk[now, u] = 0
-                else:
-                    for u in range(width):
-                        k = np.int64(line[r, u])
-                        prefix_k[now, u] = prefix_k[before, u] + k
-                        prefix_jk[now, u] = prefix_jk[before, u] + rr * k
+                for u in range(width):
+                    k = np.int64(line[r, u])
+                    prefix_k[now, u] = prefix_k[before, u] + k
+                    prefix_jk[now, u] = prefix_jk[before, u] + rr * k
         v = r - lag
         if v < 0:
             continue
@@ -1025,11 +1020,11 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     # code's second fit; windows without an off pixel keep their first fit): per off
     # pixel the rows of its column whose window reaches it, with the window's integer
     # moments slid down the column (one row in, one out: exact, any order). A pixel's
-    # refit depends only on its run and the off flags, so each is done once.
-    done = np.zeros((height if nflag else 0, width), np.uint8)
-    # per column, where the last refit stopped: the next row, its run and the window
-    # moments slid there (flags come in row order, so a column's next flag in the same
-    # run resumes the slide instead of summing its window again: the same integers)
+    # refit depends only on its run and the off flags, so each is done once: per column,
+    # where the last refit stopped (the next row, its run and the window moments slid
+    # there). Flags come in row order, so a column's refit ranges in one run only grow
+    # downwards: the next flag resumes the slide (the same integers) and never revisits
+    # a row.
     resume_row = np.full(width if nflag else 0, -1, np.int64)
     resume_run = np.full(width if nflag else 0, -1, np.int64)
     resume = np.zeros((width if nflag else 0, 6), np.int64)   # c, m1, m2, mk, mjk, hi
@@ -1055,20 +1050,18 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
                 c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
         for v in range(first, e + 1):
-            if done[v, u] == 0:
-                done[v, u] = 1
-                k = line[v, u]
-                f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
-                ln = np.float64(np.float32(f)) if f == f else np.float64(k)
-                was = out_depth[v, u] == out_depth[v, u]
-                keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0
-                z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha,
-                                      beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
-                                      plane_offset, steps, lines_max)
-                keep = keep and z >= min_depth and z <= max_depth
-                out_line[v, u] = ln if keep else np.nan
-                out_depth[v, u] = z if keep else np.nan
-                valid += (1 if keep else 0) - (1 if was else 0)
+            k = line[v, u]
+            f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
+            ln = np.float64(np.float32(f)) if f == f else np.float64(k)
+            was = out_depth[v, u] == out_depth[v, u]
+            keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0
+            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha,
+                                  beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
+                                  plane_offset, steps, lines_max)
+            keep = keep and z >= min_depth and z <= max_depth
+            out_line[v, u] = ln if keep else np.nan
+            out_depth[v, u] = z if keep else np.nan
+            valid += (1 if keep else 0) - (1 if was else 0)
             # slide to v + 1: row v − half leaves (once inside the run), row v + 1 + half
             # enters while the run reaches it
             if v - half >= s:
