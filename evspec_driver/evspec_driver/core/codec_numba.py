@@ -27,6 +27,10 @@ COUNTER_SIZE = 6
 _ROW_CD = 1
 _ROW_NON_CD = 2
 
+_BIT_INDEX = np.zeros(1 << 12, np.int64)
+_BIT_INDEX[1 << np.arange(12)] = np.arange(12)
+"""Position of a single set bit of a 12-bit vector mask (indexed by the bit's value)."""
+
 
 @numba.njit(cache=True, nogil=True)
 def evt3_output_bounds(words):
@@ -98,20 +102,20 @@ def evt3_decode(words, state, counters, x_limit, y_limit, out_t, out_x, out_y, o
                 mask = payload if word_type == 0x4 else payload & 0xFF
                 first_x = base + advance
                 t = high_us + low
-                bit = 0
+                # one pass per set bit, lowest first (a bit-by-bit scan mispredicts on
+                # every other bit: 20-25 % of the whole decode on a laser scan)
                 while mask:
-                    if mask & 1:
-                        x = first_x + bit
-                        if x < x_limit and row < y_limit:
-                            out_t[n_events] = t
-                            out_x[n_events] = x
-                            out_y[n_events] = row
-                            out_p[n_events] = polarity
-                            n_events += 1
-                        else:
-                            counters[C_OUT_OF_BOUNDS] += 1
-                    mask >>= 1
-                    bit += 1
+                    lowest = mask & -mask
+                    mask ^= lowest
+                    x = first_x + _BIT_INDEX[lowest]
+                    if x < x_limit and row < y_limit:
+                        out_t[n_events] = t
+                        out_x[n_events] = x
+                        out_y[n_events] = row
+                        out_p[n_events] = polarity
+                        n_events += 1
+                    else:
+                        counters[C_OUT_OF_BOUNDS] += 1
             else:
                 counters[C_DROPPED] += 1
             advance += width
