@@ -123,8 +123,11 @@ def test_depth_bench_quick(capsys):
     from evspec_depth.tools import depth_bench
     assert depth_bench.main(['--quick']) == 0
     payload = last_json(capsys)
-    for key in ('median_ms', 'p95_ms', 'with_decode_median_ms', 'events_per_scan'):
+    for key in ('median_ms', 'p95_ms', 'with_decode_median_ms', 'events_per_scan',
+                'decode_median_ms', 'with_messages_median_ms'):
         assert payload[key] > 0
+    assert payload['decode_median_ms'] < payload['with_decode_median_ms'] < \
+        payload['with_messages_median_ms']
     assert payload['events_per_scan'] > 250_000 and payload['fill_rate'] > 0.99
 
 

@@ -5,8 +5,10 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
 
 - ``median_ms`` / ``p95_ms``: depth from decoded events (``DepthEstimator.
   depth_from_events``: time map, latency field, lines, refinement, filter, triangulation);
-- ``with_decode_median_ms`` / ``with_decode_p95_ms``: EVT 3.0 decode of the scan's bytes +
-  depth + building the ``depth/image`` and ``depth/points`` messages
+- ``with_decode_median_ms`` / ``with_decode_p95_ms``: EVT 3.0 decode of the scan's bytes
+  (from the decoder state the stream left before the scan, as in the node) + depth;
+  ``decode_median_ms``: the decode alone; ``with_messages_median_ms`` / ``_p95_ms``: that
+  + building the ``depth/image`` and ``depth/points`` messages
   (``evspec_depth.conversions``);
 - ``at_close_median_ms`` / ``at_close_p95_ms``: what is left when a scan closes when the
   time map and the latency votes are built per 1 ms packet while it arrives (as
@@ -86,7 +88,14 @@ def build_parser():
 
 
 def simulate(calib, scene, distance_m, frames, seed):
-    """EVT 3.0 bytes, decoded events and trigger times of ``frames`` rig frames."""
+    """Per rig frame: EVT 3.0 bytes, decoded events, trigger time, decoder state before it.
+
+    A frame's bytes continue the stream (no TIME_HIGH until the next 4 096 µs step), so
+    they decode completely only with the state the earlier frames left: the fourth item,
+    a copy of the decoder before this frame, for the timed decode to start from.
+    """
+    import copy
+
     from evspec_driver.core.evt3 import Evt3Decoder
     from evspec_driver.core.virtual_rig import VirtualRig
     rig = VirtualRig(scene, calib, seed=seed, encode=True,
@@ -95,8 +104,9 @@ def simulate(calib, scene, distance_m, frames, seed):
     decoder = Evt3Decoder(rig.width, rig.height)
     for _ in range(frames):
         frame = rig.frame()
+        before = copy.deepcopy(decoder)
         events, triggers = decoder.decode(frame.evt3)
-        out.append((frame.evt3, events, int(triggers['t'][0])))
+        out.append((frame.evt3, events, int(triggers['t'][0]), before))
     return out
 
 
@@ -105,24 +115,30 @@ def bench_scans(estimator, scans, warmup, repeats):
     from builtin_interfaces.msg import Time
     from std_msgs.msg import Header
 
+    import copy
+
     from evspec_depth import conversions as conv
-    from evspec_driver.core.evt3 import Evt3Decoder
     g = estimator.geometry
     header = Header(stamp=Time(sec=1, nanosec=0), frame_id='evspec_camera_optical_frame')
     depth_ms, full_ms, close_ms, packet_ms, stages = [], [], [], [], {}
-    decoder = Evt3Decoder(g.width, g.height)
-    for i, (payload, events, origin) in enumerate(scans):
+    decode_ms, messages_ms = [], []
+    for i, (payload, events, origin, primed) in enumerate(scans):
         for _ in range(repeats):
             t0 = time.perf_counter()
             result = estimator.depth_from_events(events, origin)
             t1 = time.perf_counter()
-            decoder.reset()
+            decoder = copy.deepcopy(primed)     # the stream's state before this scan
             t2 = time.perf_counter()
             ev, _ = decoder.decode(payload)
+            if ev.size != events.size:
+                raise ValueError(f'the timed decode gave {ev.size} events, the scan has '
+                                 f'{events.size}')
+            t_decoded = time.perf_counter()
             result = estimator.depth_from_events(ev, origin)
+            t3 = time.perf_counter()
             conv.depth_image_msg(result.depth, header)
             conv.pointcloud_msg(result.depth, g.ray_x, g.ray_y, header)
-            t3 = time.perf_counter()
+            t_messages = time.perf_counter()
             # the node's way: time map + latency votes per 1 ms packet while the scan
             # arrives, the rest when it closes
             partial = estimator.open_time_map(origin)
@@ -141,12 +157,17 @@ def bench_scans(estimator, scans, warmup, repeats):
                 packet_ms.append(partial.ms)
             depth_ms.append(1e3 * (t1 - t0))
             full_ms.append(1e3 * (t3 - t2))
+            decode_ms.append(1e3 * (t_decoded - t2))
+            messages_ms.append(1e3 * (t_messages - t2))
             for k, v in result.ms.items():
                 stages.setdefault(k, []).append(v)
     return {
         'median_ms': percentile(depth_ms, 50), 'p95_ms': percentile(depth_ms, 95),
         'with_decode_median_ms': percentile(full_ms, 50),
         'with_decode_p95_ms': percentile(full_ms, 95),
+        'decode_median_ms': percentile(decode_ms, 50),
+        'with_messages_median_ms': percentile(messages_ms, 50),
+        'with_messages_p95_ms': percentile(messages_ms, 95),
         'at_close_median_ms': percentile(close_ms, 50) if close_ms else None,
         'at_close_p95_ms': percentile(close_ms, 95) if close_ms else None,
         'per_packet_ms_per_scan': percentile(packet_ms, 50) if packet_ms else None,
@@ -356,9 +377,10 @@ def main(argv=None):
                                         executor=args.executor))
     except (ValueError, OSError) as error:
         return fail('depth_bench', str(error))
-    print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth+msgs '
-          f'{payload["with_decode_median_ms"]:.2f} ms, {payload["events_per_scan"]} events '
-          'per scan')
+    print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth '
+          f'{payload["with_decode_median_ms"]:.2f} ms (+ messages '
+          f'{payload["with_messages_median_ms"]:.2f} ms), {payload["events_per_scan"]} '
+          'events per scan')
     print_json(payload)
     return 0
 
