@@ -1263,10 +1263,12 @@ def _envelope_counted_line(depths, m, rank, li, threshold, a, b, line_centre, li
     return answer
 
 
-DENSE_ROW_DIVISOR = 4
+DENSE_ROW_DIVISOR = 16
 """An envelope row whose gate opens more than ``width / DENSE_ROW_DIVISOR`` pixels is
 screened first by :func:`_envelope_row_candidates` (vectorised); sparser rows go straight
-to the scalar loop, whose early exits skip the closed pixels without loading them."""
+to the scalar loop, whose early exits skip the closed pixels without loading them. 16
+(40 of 640 pixels): the plane's envelope 1.47 -> 1.08 ms against 4, the dark scenes and
+the canopy unchanged (alternated A/B, one process)."""
 SCREEN_MARGIN = 1e-4
 """Relative margin of the dense-row screen's float32 threshold depth."""
 
