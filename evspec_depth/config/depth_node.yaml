@@ -18,6 +18,8 @@ evspec_depth:
     latency_block_px: 16
     reflectance_max: 1.0
     latency_tolerance_us: 4.0
+    pixel_floor: true
+    pixel_floor_tolerance_us: 2.0
     use_triggers: true
     scan_tail_us: 600.0
     gap_us: 1500.0

@@ -51,7 +51,8 @@ except ImportError:  # pragma: no cover - depends on the installation
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'envelope', 'envelope_radius_px', 'latency_block_px',
-                   'reflectance_max', 'latency_tolerance_us')
+                   'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
+                   'pixel_floor_tolerance_us')
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
 THROTTLE_S = 5.0
 INTAKE_PACKETS = 4000             # 4 s of 1 ms packets
@@ -192,6 +193,13 @@ class DepthNode(Node):
             'latency_tolerance_us': declare_float(self, 'latency_tolerance_us',
                                                   d.latency_tolerance_us, 0.0, 100.0,
                                                   'latency allowed below the floor [us]'),
+            'pixel_floor': declare_bool(self, 'pixel_floor', d.pixel_floor,
+                                        'a pixel whose time is a pass too late for the '
+                                        'latency floor takes the line before'),
+            'pixel_floor_tolerance_us': declare_float(self, 'pixel_floor_tolerance_us',
+                                                      d.pixel_floor_tolerance_us, 0.0, 100.0,
+                                                      'per-pixel latency allowed below the '
+                                                      'floor (timing jitter) [us]'),
         }
         backend = declare_str(self, 'backend', '', 'depth kernels: numba, numpy or empty '
                               '(auto)', read_only=True)

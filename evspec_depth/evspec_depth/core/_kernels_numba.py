@@ -351,16 +351,119 @@ def layer_hough(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_u
                 votes[b] += 1
 
 
+FLOOR_SCREEN_MARGIN_US = 0.01
+"""Slack [µs] of :func:`enforce_latency_floor`'s float32 screen (its rounding is ≲ 0.002
+µs at scan times < 2^15 µs): every pixel the exact float64 test could move is screened in."""
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _below_floor(t, k, z, pe, po, line_start, n2, dc, centre_norm2, law_offset,
+                 law_coeffs, reflectance_max, tolerance_us):
+    """Tell whether line ``k`` fails the numpy path's exact (float64) floor test."""
+    pk = np.float64(po if k % 2 else pe)
+    implied = t - (line_start[k] + pk)
+    d2 = z * z * np.float64(n2) - 2.0 * z * np.float64(dc) + centre_norm2
+    return implied < _law_us(d2 / reflectance_max, law_offset, law_coeffs) - tolerance_us
+
+
+@_jit
+def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_start,
+                          scan_start_us, line_period_us, ray_a, ray_b, line_centre,
+                          line_focal, alpha, beta, ray_norm2, ray_dot_centre, centre_norm2,
+                          law_offset, law_coeffs, reflectance_max, tolerance_us, gate,
+                          flags):
+    """:func:`.lines.enforce_latency_floor` in place; returns how many pixels moved.
+
+    Per row a branch-free float32 screen (uniform line starts ``scan_start_us + k ·
+    line_period_us``, which the fast decode requires; the law by Horner's rule: at most
+    three coefficients, the caller's numpy path takes more) flags every pixel within
+    ``FLOOR_SCREEN_MARGIN_US`` of the floor; the flagged ones take the exact float64 test
+    of the numpy path and move a line earlier while they fail it (depth of the new line
+    in float32, as :func:`decode_lines_split`). ``gate`` (H, W) uint8 (size 0: none):
+    set to 1 where a pixel moved. ``flags`` (W,) uint8 scratch.
+    """
+    height, width = line.shape
+    f32 = np.float32
+    centre32 = f32(line_centre)
+    inv_focal32 = f32(1.0 / line_focal)
+    alpha32 = f32(alpha)
+    beta32 = f32(beta)
+    s0 = f32(scan_start_us)
+    period = f32(line_period_us)
+    two = f32(2.0)
+    c = np.zeros(3)
+    for i in range(min(law_coeffs.size, 3)):
+        c[i] = law_coeffs[i]
+    c1, c2, c3 = f32(c[0]), f32(c[1]), f32(c[2])
+    off32 = f32(law_offset)
+    inv_rmax32 = f32(1.0 / reflectance_max)
+    limit32 = f32(tolerance_us - FLOOR_SCREEN_MARGIN_US)
+    cn2 = f32(centre_norm2)
+    gated = gate.size > 0
+    moved = 0
+    one = f32(1.0)
+    zero = f32(0.0)
+    for v in range(height):
+        count = 0
+        line_row, depth_row, time_row = line[v], depth[v], tmap[v]
+        even_row, odd_row = phase_even[v], phase_odd[v]
+        norm_row, dot_row = ray_norm2[v], ray_dot_centre[v]
+        for u in range(width):
+            k = line_row[u]
+            z = depth_row[u]
+            # the parity select on the integer: on a float compare LLVM keeps the two
+            # loads as branches and the loop scalar (5x slower)
+            passes = s0 + f32(k) * period + (odd_row[u] if k & 1 else even_row[u])
+            implied = time_row[u] - passes
+            x = (z * z * norm_row[u] - two * z * dot_row[u] + cn2) * inv_rmax32
+            floor = off32 + x * (c1 + x * (c2 + x * c3))
+            screened = (f32(k) >= one) & (z > zero) & (implied < floor - limit32)
+            flags[u] = np.uint8(screened)
+            count += np.int32(screened)
+        for u in range(width if count else 0):
+            if flags[u] == 0:
+                continue
+            t = np.float64(tmap[v, u])
+            pe, po = phase_even[v, u], phase_odd[v, u]
+            k = line[v, u]
+            z = np.float64(depth[v, u])
+            new, zn = k, depth[v, u]
+            while new >= 1 and _below_floor(t, new, z, pe, po, line_start, ray_norm2[v, u],
+                                            ray_dot_centre[v, u], centre_norm2, law_offset,
+                                            law_coeffs, reflectance_max, tolerance_us):
+                zk = _depth_of_line(f32(new - 1), ray_a[v, u], ray_b[v, u], centre32,
+                                    inv_focal32, alpha32, beta32)
+                if not (zk > 0 and zk < np.inf):
+                    break
+                new -= 1
+                zn = zk
+                z = np.float64(zk)
+            if new == k:
+                continue
+            pk = np.float64(po if k % 2 else pe)
+            pn = np.float64(po if new % 2 else pe)
+            resid[v, u] = f32(np.float64(resid[v, u])
+                              + (line_start[k] + pk) - (line_start[new] + pn))
+            line[v, u] = new
+            depth[v, u] = zn
+            if gated:
+                gate[v, u] = 1
+            moved += 1
+    return moved
+
+
 @_jit
 def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latency,
                    layer_inverse_q, inv_bin, law_offset, law_coeffs, phase_even, phase_odd,
                    line_start, uniform, scan_start_us, line_period_us, line_centre,
                    line_focal, alpha, beta, ray_a, ray_b, ray_norm2, ray_dot_centre,
-                   centre_norm2):
+                   centre_norm2, floor, reflectance_max, tolerance_us):
     """Decode again, with the layer's latency, the pixels of each block's second layer.
 
     Updates ``line``, ``resid`` and ``depth`` in place; returns how many pixels changed
     line. The layer latency is corrected per pixel for distance like :func:`decode_lines`.
+    With ``floor`` each redecoded pixel then takes the latency floor of
+    :func:`enforce_latency_floor` (``reflectance_max``, ``tolerance_us``).
     """
     height, width = tmap.shape
     ncoef = law_coeffs.size
@@ -402,13 +505,29 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
                 if abs(r) > line_period_us:
                     continue
                 ki = int(k)
+                zz = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
+                                    alpha, beta)
+                zs = np.float32(zz) if zz > 0.0 else np.float32(np.nan)
+                if floor:
+                    t = np.float64(tmap[v, u])
+                    pe, po = phase_even[v, u], phase_odd[v, u]
+                    while ki >= 1 and zs > 0 and _below_floor(
+                            t, ki, np.float64(zs), pe, po, line_start, ray_norm2[v, u],
+                            ray_dot_centre[v, u], centre_norm2, law_offset, law_coeffs,
+                            reflectance_max, tolerance_us):
+                        zk = _depth_of_line(np.float64(ki - 1), ray_a[v, u], ray_b[v, u],
+                                            line_centre, inv_focal, alpha, beta)
+                        if not (zk > 0.0 and zk < np.inf):
+                            break
+                        r += ((line_start[ki] + np.float64(po if ki % 2 else pe))
+                              - (line_start[ki - 1] + np.float64(pe if ki % 2 else po)))
+                        ki -= 1
+                        zs = np.float32(zk)
                 if ki != line[v, u]:
                     changed += 1
                 line[v, u] = ki
                 resid[v, u] = r
-                zz = _depth_of_line(k, ray_a[v, u], ray_b[v, u], line_centre, inv_focal,
-                                    alpha, beta)
-                depth[v, u] = zz if zz > 0.0 else np.nan
+                depth[v, u] = zs
     return changed
 
 

@@ -11,6 +11,9 @@
   ``jump`` lines) recovers the fractional line to a few hundredths of a line. A second fit
   without the pixels more than ``reject`` lines off corrects isolated off-by-one decodes
   (close passes at the ends of a bidirectional line).
+- :func:`enforce_latency_floor`: a pixel whose implied latency at its line lies below
+  the latency floor takes the line before (the decode's latency was too short by more
+  than half a line period).
 - :func:`support_count`: 8-neighbours on the same surface, the outlier filter's input (a
   background-activity event decodes to a random line and has none).
 """
@@ -111,11 +114,13 @@ def decode_lines(tmap, latency_us, geometry, inverse_reflectance=None, prior=Non
     return out_line, out_resid, out_depth
 
 
-def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, backend=None):
+def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, backend=None,
+                   floor_tolerance_us=None):
     """Decode again the pixels of each block's second depth layer with that layer's latency.
 
     ``layer``: :class:`~.latency_field.LayerField`. Updates ``line``, ``resid`` and
-    ``depth`` in place; returns how many pixels changed line.
+    ``depth`` in place; returns how many pixels changed line. ``floor_tolerance_us`` (not
+    None): the redecoded pixels then take the latency floor (:func:`enforce_latency_floor`).
     """
     from .latency_field import INVERSE_DEPTH_BIN
     g = geometry
@@ -127,7 +132,9 @@ def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, back
             layer.inverse_reflectance, INVERSE_DEPTH_BIN, float(prior.offset_us), coeffs,
             g.phase_even_us, g.phase_odd_us, g.line_start_us, _uniform_starts(g),
             g.scan_start_us, g.line_period_us, g.line_centre, g.line_focal, g.coef_alpha,
-            g.coef_beta, g.ray_a, g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2))
+            g.coef_beta, g.ray_a, g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2,
+            floor_tolerance_us is not None, float(prior.reflectance_max),
+            float(floor_tolerance_us or 0.0)))
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     b = (v // block) * nbx + u // block
     target = layer.bin[b]
@@ -147,11 +154,81 @@ def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, back
     new_line, new_resid, new_depth = _finish_decode(tv, k, r, g, sel)
     ok = new_line >= 0
     v, u = v[ok], u[ok]
-    changed = int(np.count_nonzero(line[v, u] != new_line[ok]))
+    before = line[v, u].copy()
     line[v, u] = new_line[ok]
     resid[v, u] = new_resid[ok]
     depth[v, u] = new_depth[ok]
-    return changed
+    if floor_tolerance_us is not None:
+        _floor_numpy(tmap, line, resid, depth, g, prior, floor_tolerance_us, None, v, u)
+    return int(np.count_nonzero(line[v, u] != before))
+
+
+def enforce_latency_floor(tmap, line, resid, depth, geometry, prior, tolerance_us,
+                          gate=None, backend=None):
+    """Move pixels decoded a pass too late back to the latest line their time allows.
+
+    A pixel's implied latency at its line ``k`` is ``t − pass(k)``; no surface fires
+    earlier than the latency floor ``prior.floor_us(d²)`` at its squared projector
+    distance (the brightest surface the prior allows, facing the projector). Where the
+    implied latency lies more than ``tolerance_us`` below it, pass ``k`` cannot have fired
+    the pixel: it takes ``k − 1`` (one pass earlier, a longer latency), and so on while
+    the test fails (where the two parities' passes nearly coincide one step gains little).
+    That is where the decode's latency was short by more than half a line period: grazing
+    wire edges, the second surface of a layer block. ``tolerance_us`` covers the timing
+    jitter of the brightest pixels (the rig's ``0.5 + 0.1 × excess`` µs: 0.7 µs at 1 m,
+    so 2 µs is 3 σ). ``line`` (int32), ``resid`` [µs] and ``depth`` [m] (float32, NaN
+    none) are updated in place; a line without a positive depth is not taken. ``gate``
+    (uint8, optional): set to 1 where a pixel moved (the envelope then examines it).
+    Returns how many pixels moved.
+    """
+    g = geometry
+    coeffs = np.asarray(prior.coeffs, np.float64)
+    if resolve_backend(backend) == 'numba' and _uniform_starts(g) and coeffs.size <= 3:
+        return int(numba_kernels().enforce_latency_floor(
+            tmap, line, resid, depth, g.phase_even_us, g.phase_odd_us, g.line_start_us,
+            g.scan_start_us, g.line_period_us, g.ray_a, g.ray_b, g.line_centre,
+            g.line_focal, g.coef_alpha, g.coef_beta, g.ray_norm2, g.ray_dot_centre,
+            g.centre_norm2, float(prior.offset_us), coeffs, float(prior.reflectance_max),
+            float(tolerance_us), gate if gate is not None else np.zeros((0, 0), np.uint8),
+            np.empty(g.width, np.uint8)))
+    v, u = np.nonzero((line >= 1) & (depth > 0))
+    return _floor_numpy(tmap, line, resid, depth, g, prior, tolerance_us, gate, v, u)
+
+
+def _floor_numpy(tmap, line, resid, depth, g, prior, tolerance_us, gate, v, u):
+    """:func:`enforce_latency_floor` on the pixels ``(v, u)`` (numpy)."""
+    start = line[v, u].astype(np.int64)
+    k = start.copy()
+    z = depth[v, u].astype(np.float64)
+    t = tmap[v, u].astype(np.float64)
+    pe = g.phase_even_us[v, u].astype(np.float64)
+    po = g.phase_odd_us[v, u].astype(np.float64)
+    n2 = g.ray_norm2[v, u].astype(np.float64)
+    dc = g.ray_dot_centre[v, u].astype(np.float64)
+    active = (k >= 1) & (z > 0)
+    while active.any():
+        i = np.flatnonzero(active)
+        implied = t[i] - (g.line_start_us[k[i]] + np.where(k[i] % 2 == 1, po[i], pe[i]))
+        d2 = z[i] * z[i] * n2[i] - 2.0 * z[i] * dc[i] + g.centre_norm2
+        below = (k[i] >= 1) & (implied < prior.floor_us(d2) - tolerance_us)
+        i = i[below]
+        zn = _line_depth_numpy(k[i] - 1, g, (v[i], u[i]))
+        step = np.isfinite(zn)
+        active[:] = False
+        i, zn = i[step], zn[step]
+        k[i] -= 1
+        z[i] = zn.astype(np.float32)     # the stored depth, as the kernel tests it
+        active[i] = True
+    moved = k != start
+    v, u, k, start, z = v[moved], u[moved], k[moved], start[moved], z[moved]
+    pe, po = pe[moved], po[moved]
+    resid[v, u] = (resid[v, u] + (g.line_start_us[start] + np.where(start % 2 == 1, po, pe))
+                   - (g.line_start_us[k] + np.where(k % 2 == 1, po, pe)))
+    line[v, u] = k
+    depth[v, u] = z
+    if gate is not None:
+        gate[v, u] = 1
+    return int(v.size)
 
 
 def _column_fit_numpy(line, weight, run_start, run_end, half):

@@ -51,7 +51,9 @@ class DepthConfig:
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
     surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``;
     ``reflectance_max`` and
-    ``latency_tolerance_us``: the latency floor rule; ``refine`` (+ ``refine_half_window``
+    ``latency_tolerance_us``: the latency floor rule; ``pixel_floor`` (+
+    ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
+    split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
     rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit;
     ``outlier_filter`` + ``min_support``: neighbours a pixel needs; ``min_depth_m`` /
     ``max_depth_m``: valid depth range; ``backend``: ``numba``/``numpy``/None (auto).
@@ -68,6 +70,8 @@ class DepthConfig:
     envelope_radius_px: int = 3
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
+    pixel_floor: bool = True
+    pixel_floor_tolerance_us: float = 2.0
     refine: bool = True
     refine_half_window: int = 5
     refine_jump_lines: int = 3
@@ -86,6 +90,7 @@ class DepthConfig:
             'cluster_us': (0.1, 1000.0), 'latency_block_px': (4, 128),
             'latency_step': (1, 8), 'envelope_radius_px': (1, 10),
             'reflectance_max': (1e-3, 10.0), 'latency_tolerance_us': (0.0, 100.0),
+            'pixel_floor_tolerance_us': (0.0, 100.0),
             'refine_half_window': (1, 50), 'refine_jump_lines': (1, 50),
             'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
             'min_depth_m': (0.01, 100.0), 'max_depth_m': (0.02, 1000.0),
@@ -458,6 +463,7 @@ class DepthEstimator:
             line_int, resid, depth0 = ln.decode_lines(tmap, field_.pixel_us, g,
                                                       field_.inverse_reflectance, prior,
                                                       self.backend)
+        floor_moved = self._enforce_floor(tmap, line_int, resid, depth0, prior)
         ms['decode'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         layer_blocks = relabelled = 0
@@ -466,8 +472,11 @@ class DepthEstimator:
                                       c.latency_block_px, backend=self.backend)
             layer_blocks = layer.count
             if layer_blocks:
-                relabelled = ln.redecode_layer(tmap, depth0, line_int, resid, layer, g,
-                                               c.latency_block_px, prior, self.backend)
+                # (a second surface's latency can put its pixels below the floor too)
+                relabelled = ln.redecode_layer(
+                    tmap, depth0, line_int, resid, layer, g, c.latency_block_px, prior,
+                    self.backend, c.pixel_floor_tolerance_us if self._floor_on(prior)
+                    else None)
                 if relabelled and self._gate_valid:
                     self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
@@ -502,6 +511,7 @@ class DepthEstimator:
                  'decoded': int(np.count_nonzero(line_int >= 0)),
                  'rejected_support': int(rejected), 'layer_blocks': int(layer_blocks),
                  'layer_relabelled': int(relabelled), 'envelope_moved': int(moved),
+                 'floor_moved': int(floor_moved),
                  'valid': int(valid),
                  'ambiguous_blocks': int(np.count_nonzero(field_.ambiguous))}
         return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,
@@ -528,6 +538,18 @@ class DepthEstimator:
             float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE)
         self._gate_valid = self._gate_wanted()
         return line_int, b['resid'], b['depth0']
+
+    def _floor_on(self, prior):
+        return bool(self.config.pixel_floor and prior.has_law)
+
+    def _enforce_floor(self, tmap, line_int, resid, depth0, prior):
+        """Apply the per-pixel latency floor (``pixel_floor``); return the pixels moved."""
+        c = self.config
+        if not self._floor_on(prior):
+            return 0
+        gate = self._buffers()['gate'] if self._gate_valid else None
+        return ln.enforce_latency_floor(tmap, line_int, resid, depth0, self.geometry, prior,
+                                        c.pixel_floor_tolerance_us, gate, self.backend)
 
     use_envelope_gate = True
     """Let the decode flag the pixels the envelope can skip (False: the envelope tests all;

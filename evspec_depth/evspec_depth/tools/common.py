@@ -52,6 +52,12 @@ def add_depth_options(parser):
                              'wall get the wall\'s latency)')
     parser.add_argument('--reflectance-max', type=float, default=1.0,
                         help='brightest surface vs a 99 %% panel (latency floor)')
+    parser.add_argument('--no-pixel-floor', action='store_true',
+                        help='no per-pixel latency floor after the decode (pixels whose '
+                             'time is a pass too late for the field stay a line too far)')
+    tolerance = DepthConfig.pixel_floor_tolerance_us
+    parser.add_argument('--pixel-floor-tolerance-us', type=float, default=tolerance,
+                        help=f'µs below the floor a pixel may fire (default {tolerance})')
     parser.add_argument('--backend', choices=('numba', 'numpy'), default=None,
                         help='depth kernels (default: numba when installed)')
 
@@ -65,6 +71,9 @@ def depth_config(args, **overrides):
                   envelope_radius_px=getattr(args, 'envelope_radius_px',
                                              DepthConfig.envelope_radius_px),
                   layer_split=not getattr(args, 'no_layer_split', False),
+                  pixel_floor=not getattr(args, 'no_pixel_floor', False),
+                  pixel_floor_tolerance_us=getattr(args, 'pixel_floor_tolerance_us',
+                                                   DepthConfig.pixel_floor_tolerance_us),
                   reflectance_max=args.reflectance_max, backend=args.backend)
     values.update(overrides)
     return DepthConfig(**values).validated()
