@@ -31,6 +31,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import Header
 
 from evspec_depth import conversions as conv
 from evspec_depth.core.pipeline import DepthConfig, DepthConfigError
@@ -103,8 +104,11 @@ class DepthNode(Node):
                                   nominal_depth_m=self.node_config.nominal_depth_m)
         self.decoder = PacketDecoder(self.width, self.height)
         self.geometry = self.stream.estimator.geometry
-        # load the kernels now, not on the first scan (which would back the stream up)
-        self.stream.estimator.warm_up()
+        # load the kernels now, not on the first scan: compiling one (a cold numba cache,
+        # the first run after an install) holds the GIL for seconds while packets arrive
+        warm = self.stream.estimator.warm_up()
+        conv.depth_image_msg(warm.depth, Header())
+        conv.pointcloud_msg(warm.depth, self.geometry.ray_x, self.geometry.ray_y, Header())
         self.frame_id = self.node_config.frame_id or cam.frame_id or \
             'evspec_camera_optical_frame'
         self.counters = collections.Counter()
@@ -450,7 +454,6 @@ class DepthNode(Node):
                        f'calibration {self.calibration.name!r} for the intrinsics')
 
     def _output_header(self, token):
-        from std_msgs.msg import Header
         header = Header()
         if token is not None:
             header.stamp = token.header.stamp

@@ -267,3 +267,52 @@ def test_config_errors_name_the_field():
     for radius in (0, 11, 2.5):
         with pytest.raises(DepthConfigError, match='envelope_radius_px'):
             DepthConfig(envelope_radius_px=radius).validated()
+
+
+WARM_UP_PROBE = """
+import json, numba, numpy as np
+from std_msgs.msg import Header
+from evspec_depth import conversions as conv
+from evspec_depth.core.backend import numba_kernels
+from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
+from evspec_driver.core.virtual_rig import VirtualRig
+kernels = numba_kernels()
+est = DepthEstimator('portable', DepthConfig(reflectance_max=0.15))
+warm = est.warm_up()
+conv.pointcloud_msg(warm.depth, est.geometry.ray_x, est.geometry.ray_y, Header())
+dispatchers = {n: f for n, f in vars(kernels).items()
+               if isinstance(f, numba.core.registry.CPUDispatcher)}
+before = {n: len(f.signatures) for n, f in dispatchers.items()}
+frame = VirtualRig('canopy', 'portable', seed=0, scene_params={'distance_m': 0.8},
+                   encode=False).frame()
+partial = est.open_time_map(int(frame.triggers['t'][0]))
+for chunk in np.array_split(frame.events, 13):
+    partial.add(chunk)
+result = est.depth_from_partial(partial, power=0.8)
+conv.depth_image_msg(result.depth, Header())
+conv.pointcloud_msg(result.depth, est.geometry.ray_x, est.geometry.ray_y, Header())
+print(json.dumps({'stats': result.stats, 'grown': sorted(
+    n for n, f in dispatchers.items() if len(f.signatures) != before[n])}))
+"""
+
+
+def test_warm_up_compiles_every_kernel_a_scan_and_its_messages_use():
+    """After ``warm_up`` a real scan (envelope moves, layers, floor) compiles nothing new.
+
+    In a fresh process: here earlier tests may have compiled the kernels already. With a
+    cold numba cache a kernel first compiled on a live scan holds the GIL for seconds.
+    """
+    import json
+    import subprocess
+    import sys
+
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba is not installed: the numpy paths compile nothing')
+    run = subprocess.run([sys.executable, '-c', WARM_UP_PROBE], capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    stats = out['stats']
+    assert stats['envelope_moved'] and stats['layer_blocks'] and stats['floor_moved']
+    assert out['grown'] == []

@@ -391,3 +391,52 @@ def test_output_bounds_count_every_event_and_trigger_word():
     vectors = np.array([word(0x4, 0xFFF), word(0x5, 0xFFF), word(0x2, 5), word(0xA, 1)],
                        np.uint16)
     assert tuple(kernels.evt3_output_bounds(vectors)) == (12 + 8 + 1, 1)
+
+
+CODEC_WARM_UP_PROBE = """
+import json, numpy as np
+from evspec_driver.core.codec_errors import numba_kernels
+from evspec_driver.core.events import EVENT_DTYPE, TRIGGER_DTYPE
+from evspec_driver.core.evt2 import Evt2Decoder, encode_evt2
+from evspec_driver.core.evt3 import Evt3Decoder, encode_evt3
+kernels = numba_kernels()
+kernels.warm_up()
+dispatchers = {'evt3_output_bounds': kernels.evt3_output_bounds,
+               'evt3_decode': kernels.evt3_decode, 'evt2_decode': kernels.evt2_decode}
+before = {n: len(d.signatures) for n, d in dispatchers.items()}
+rng = np.random.default_rng(3)
+events = np.zeros(500, EVENT_DTYPE)
+events['t'] = np.sort(rng.integers(0, 20_000, events.size))
+events['x'] = rng.integers(0, 640, events.size)
+events['y'] = rng.integers(0, 480, events.size)
+events['p'] = rng.integers(0, 2, events.size)
+for n_triggers in (0, 1, 3):
+    triggers = np.zeros(n_triggers, TRIGGER_DTYPE)
+    triggers['t'] = np.sort(rng.integers(0, 20_000, n_triggers))
+    for payload in (encode_evt3(events, triggers), encode_evt3(events[:1], triggers)):
+        for words in (payload, bytes(payload)):     # writable array, read-only bytes
+            Evt3Decoder(640, 480, backend='numba').decode(words)
+    payload = encode_evt2(events, triggers)
+    for words in (payload, bytes(payload)):
+        Evt2Decoder(640, 480, backend='numba').decode(words)
+print(json.dumps(sorted(n for n, d in dispatchers.items()
+                        if len(d.signatures) != before[n])))
+"""
+
+
+def test_warm_up_compiles_the_versions_real_packets_use():
+    """No packet compiles a kernel version of its own after ``warm_up`` (a fresh process).
+
+    numba compiles per argument type (read-only or writable words, strided or contiguous
+    record fields); with a cold cache a version first needed on a live packet holds the
+    GIL for seconds in the subscriber's callback, and the packets meanwhile are lost.
+    """
+    import json
+    import subprocess
+    import sys
+    if not numba_kernels():
+        pytest.skip('numba is not installed: the numpy decoders compile nothing')
+    run = subprocess.run([sys.executable, '-c', CODEC_WARM_UP_PROBE], capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert json.loads(run.stdout.strip().splitlines()[-1]) == []

@@ -35,6 +35,7 @@ from rclpy.task import Future
 from evspec_driver.conversions import PacketFormatError, packet_words
 from evspec_driver.core.calibration import load_calibration
 from evspec_driver.core.event_sources import PROJECTOR_MODE_NAMES, snapshot_from_rig_state
+from evspec_driver.core.stream_decoder import warm_up_kernels
 from evspec_driver.ros_utils import (declare_bool, declare_float, declare_int, declare_str,
                                      diagnostic_array, events_qos, reliable_qos,
                                      rig_state_qos, run_node)
@@ -139,6 +140,8 @@ class SpectralNode(Node):
         self._last_decoded_us = None
         self._last_seq = None
         self._last_packet_stamp = None   # header stamp of the latest event packet
+        # the decoder is made on the first packet: load its kernels now, not then
+        warm_up_kernels()
 
         self._cube_pub = self.create_publisher(MultispectralCube, 'spectral/cube',
                                                reliable_qos(2))

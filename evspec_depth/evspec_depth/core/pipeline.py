@@ -314,7 +314,8 @@ class DepthEstimator:
 
         The numba kernels load (or compile) on their first call — hundreds of ms that a
         node would otherwise spend on its first scan while packets pile up (the per-packet
-        time map's kernels as well, when the configuration builds one). The scan: ON
+        time map's kernels as well, when the configuration builds one, and the envelope's
+        that run only after a move: ``surface_envelope.warm_up_kernels``). The scan: ON
         events at the exact beam times of a frontal plane at ``depth_m`` with a nearer
         patch at ``near_m`` (a second depth layer). Returns the :class:`DepthResult`.
         """
@@ -338,6 +339,8 @@ class DepthEstimator:
         if partial is not None:     # the per-packet kernels too (depth_node's path)
             partial.add(events)
             self.depth_from_partial(partial)
+        if self.backend == 'numba':
+            se.warm_up_kernels(self.geometry)
         return self.depth_from_events(events, 0)
 
     def depth_from_events(self, events, origin_us, time_offset_us=0.0, power=1.0):

@@ -34,11 +34,13 @@ class PacketDecoder:
     """
 
     def __init__(self, width, height, backend=None):
+        from evspec_driver.core.stream_decoder import warm_up_kernels
         self.width = int(width)
         self.height = int(height)
         self.backend = backend
         self._decoders = {}
         self._carried = {}
+        warm_up_kernels()      # the decoders are made on the first packet: load them now
 
     def _decoder(self, encoding):
         dec = self._decoders.get(encoding)

@@ -139,6 +139,27 @@ def line_depth_monotonicity(geometry):
     return out
 
 
+def warm_up_kernels(geometry):
+    """Compile (or load) the numba kernels that run only once a pixel moves.
+
+    :func:`envelope_redecode` calls ``envelope_apply`` and ``envelope_region`` only after
+    a move, which a synthetic warm-up scan need not produce; compiling them on a real
+    scan's first move holds the GIL for seconds (cold cache) while packets arrive. Called
+    with no moves on 1 × 1 arrays of the real calls' types (no-ops).
+    """
+    kernels = numba_kernels()
+    if kernels is None:
+        return
+    g = geometry
+    moves = np.zeros((1, 3), np.int32)
+    line = np.zeros((1, 1), np.int32)
+    depth = np.zeros((1, 1), np.float32)
+    flags = np.zeros((1, 1), np.uint8)
+    kernels.envelope_apply(moves, 0, line, depth, flags, g.ray_a, g.ray_b, g.line_centre,
+                           g.line_focal, g.coef_alpha, g.coef_beta)
+    kernels.envelope_region(moves, 0, 1, flags, flags, flags.copy())
+
+
 def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
                       quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,

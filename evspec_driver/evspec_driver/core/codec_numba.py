@@ -342,23 +342,50 @@ def _emit_trigger(out, n_out, trig_t, trig_id, trig_p, j, state):
 _warmed_up = False
 
 
+def kernel_words(words):
+    """Return ``words`` as the decoders' one argument type: a read-only view (no copy).
+
+    numba compiles one machine-code version per argument type, and read-only (a ROS
+    message's bytes) and writable (a file, a joined carry) arrays are different types: a
+    version first needed on a live packet compiles while the callback holds the GIL —
+    seconds with a cold cache, during which the packets that arrive are lost.
+    """
+    view = words.view()
+    view.flags.writeable = False
+    return view
+
+
+def record_buffer(count, dtype):
+    """Return an output record array of at least 2 records (``np.empty``).
+
+    Its field views are then strided (numba layout ``A``) whatever ``count`` is: a 0- or
+    1-record field view is contiguous (``C``), another type, another compiled version.
+    """
+    return np.empty(max(int(count), 2), dtype=dtype)
+
+
 def warm_up():
-    """Compile (or load from numba's cache) every kernel once, so timings exclude it."""
+    """Compile (or load from numba's cache) every kernel once, so timings exclude it.
+
+    With the argument types of the real calls (:func:`kernel_words`,
+    :func:`record_buffer`), so that no first packet compiles a version of its own.
+    """
     global _warmed_up
     if _warmed_up:
         return
     from .events import EVENT_DTYPE, TRIGGER_DTYPE
-    events = np.empty(1, dtype=EVENT_DTYPE)
-    triggers = np.empty(1, dtype=TRIGGER_DTYPE)
+    events = record_buffer(1, EVENT_DTYPE)
+    triggers = record_buffer(1, TRIGGER_DTYPE)
     counters = np.zeros(COUNTER_SIZE, dtype=np.int64)
-    words16 = np.array([0x8000], dtype=np.uint16)
+    words16 = kernel_words(np.array([0x8000], dtype=np.uint16))
     evt3_output_bounds(words16)
     evt3_decode(words16, np.zeros(E3_STATE_SIZE, dtype=np.int64), counters, 2048, 2048,
                 events['t'], events['x'], events['y'], events['p'], triggers['t'],
                 triggers['id'], triggers['p'])
-    evt2_decode(np.array([0x80000000], dtype=np.uint32), np.zeros(E2_STATE_SIZE, np.int64),
-                counters, 2048, 2048, 1, 0, 1, events['t'], events['x'], events['y'],
-                events['p'], triggers['t'], triggers['id'], triggers['p'])
+    evt2_decode(kernel_words(np.array([0x80000000], dtype=np.uint32)),
+                np.zeros(E2_STATE_SIZE, np.int64), counters, 2048, 2048, 1, 0, 1,
+                events['t'], events['x'], events['y'], events['p'], triggers['t'],
+                triggers['id'], triggers['p'])
     one = np.zeros(1, dtype=np.int64)
     evt3_encode(one, one, one, one, one[:0], one[:0], one[:0], 2048,
                 np.full(3, -1, dtype=np.int64), np.empty(8, dtype=np.uint16))

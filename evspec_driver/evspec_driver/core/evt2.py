@@ -65,14 +65,14 @@ class Evt2Decoder(StreamDecoder):
         kernels = numba_kernels()
         state = np.array([self._started, self._base_us, self._shift_us], dtype=np.int64)
         counters = np.zeros(kernels.COUNTER_SIZE, dtype=np.int64)
-        events = np.empty(words.size, dtype=EVENT_DTYPE)
+        events = kernels.record_buffer(words.size, EVENT_DTYPE)
         # Triggers are rare: bound them with a cheap count instead of allocating n records.
         max_triggers = int(np.count_nonzero((words >> 28) == TYPE_EXT_TRIGGER))
-        triggers = np.empty(max_triggers, dtype=TRIGGER_DTYPE)
+        triggers = kernels.record_buffer(max_triggers, TRIGGER_DTYPE)
         n_events, n_triggers = kernels.evt2_decode(
-            words, state, counters, self._x_limit(), self._y_limit(), MAX_TIME_HIGH_US,
-            LOOP_THRESHOLD_US, TIME_LOOP_US, events['t'], events['x'], events['y'],
-            events['p'], triggers['t'], triggers['id'], triggers['p'])
+            kernels.kernel_words(words), state, counters, self._x_limit(), self._y_limit(),
+            MAX_TIME_HIGH_US, LOOP_THRESHOLD_US, TIME_LOOP_US, events['t'], events['x'],
+            events['y'], events['p'], triggers['t'], triggers['id'], triggers['p'])
         self._started = bool(state[0])
         self._base_us = int(state[1])
         self._shift_us = int(state[2])

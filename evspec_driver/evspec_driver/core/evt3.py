@@ -225,9 +225,10 @@ class Evt3Decoder(StreamDecoder):
                           self._row_kind, self._vector_base, self._vector_advance,
                           self._vector_polarity, self._vector_base_seen], dtype=np.int64)
         counters = np.zeros(kernels.COUNTER_SIZE, dtype=np.int64)
+        words = kernels.kernel_words(words)
         max_events, max_triggers = kernels.evt3_output_bounds(words)
-        events = np.empty(max_events, dtype=EVENT_DTYPE)
-        triggers = np.empty(max_triggers, dtype=TRIGGER_DTYPE)
+        events = kernels.record_buffer(max_events, EVENT_DTYPE)
+        triggers = kernels.record_buffer(max_triggers, TRIGGER_DTYPE)
         x_limit, y_limit = self._x_limit(), self._y_limit()
         n_events, n_triggers = kernels.evt3_decode(
             words, state, counters, x_limit, y_limit, events['t'], events['x'], events['y'],

@@ -12,6 +12,17 @@ from .codec_errors import (DecoderStats, as_byte_array, numba_kernels, resolve_b
 from .events import EVENT_DTYPE, TRIGGER_DTYPE
 
 
+def warm_up_kernels():
+    """Load (or compile) the numba decoders now, if numba is installed.
+
+    For a subscriber that creates its decoder on the first packet: there the load — with a
+    cold cache a compile of seconds, the GIL held — would drop the packets arriving
+    meanwhile. Cheap once done (the kernels load once per process).
+    """
+    if resolve_backend(None) == 'numba':
+        numba_kernels().warm_up()
+
+
 class StreamDecoder:
     """Base of the stateful decoders: feed packets in order, get events out.
 
