@@ -39,7 +39,10 @@ from .backend import numba_kernels, resolve_backend
 RADIUS_PX = 3
 QUANTILE = 0.15
 THRESHOLD_LINES = 1.2
-REL_TOL = 0.2
+REL_TOL = 0.1
+"""Same surface: depths within 10 % (a flank 5 lines late at 1 m is ≈ 8 % off). 0.2
+let the globe's back wires and the canopy's farther leaves pull pixels onto their lines
+(session 10 sweep: README "Per-pixel latency floor")."""
 MIN_COUNT = 5
 ITERATIONS = 2
 COS_MIN = 0.15
