@@ -40,7 +40,7 @@ class PacketDecoder:
         self.backend = backend
         self._decoders = {}
         self._carried = {}
-        warm_up_kernels()      # the decoders are made on the first packet: load them now
+        warm_up_kernels(backend)   # the decoders are made on the first packet: load now
 
     def _decoder(self, encoding):
         dec = self._decoders.get(encoding)

@@ -12,14 +12,14 @@ from .codec_errors import (DecoderStats, as_byte_array, numba_kernels, resolve_b
 from .events import EVENT_DTYPE, TRIGGER_DTYPE
 
 
-def warm_up_kernels():
-    """Load (or compile) the numba decoders now, if numba is installed.
+def warm_up_kernels(backend=None):
+    """Load (or compile) the numba decoders now when ``backend`` resolves to numba.
 
     For a subscriber that creates its decoder on the first packet: there the load — with a
     cold cache a compile of seconds, the GIL held — would drop the packets arriving
     meanwhile. Cheap once done (the kernels load once per process).
     """
-    if resolve_backend(None) == 'numba':
+    if resolve_backend(backend) == 'numba':
         numba_kernels().warm_up()
 
 
