@@ -366,6 +366,30 @@ def _below_floor(t, k, z, pe, po, line_start, n2, dc, centre_norm2, law_offset,
     return implied < _law_us(d2 / reflectance_max, law_offset, law_coeffs) - tolerance_us
 
 
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _floor_line(t, k, z, pe, po, line_start, n2, dc, centre_norm2, law_offset, law_coeffs,
+                reflectance_max, tolerance_us, a, b, centre32, inv_focal32, alpha32,
+                beta32):
+    """Latest line ``≤ k`` that passes :func:`_below_floor` (one with a positive depth).
+
+    ``z`` float32 depth of line ``k`` (NaN: none, no move). Returns ``(line, its float32
+    depth, pass(k) − pass(line) [µs])`` — the residual's change (0 when it stays).
+    """
+    new, zn = k, z
+    while new >= 1 and zn > 0 and _below_floor(t, new, np.float64(zn), pe, po, line_start,
+                                               n2, dc, centre_norm2, law_offset,
+                                               law_coeffs, reflectance_max, tolerance_us):
+        zk = _depth_of_line(np.float32(new - 1), a, b, centre32, inv_focal32, alpha32,
+                            beta32)
+        if not (zk > 0 and zk < np.inf):
+            break
+        new -= 1
+        zn = zk
+    shift = ((line_start[k] + np.float64(po if k % 2 else pe))
+             - (line_start[new] + np.float64(po if new % 2 else pe)))
+    return new, zn, shift
+
+
 @_jit
 def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_start,
                           scan_start_us, line_period_us, ray_a, ray_b, line_centre,
@@ -423,27 +447,15 @@ def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_
         for u in range(width if count else 0):
             if flags[u] == 0:
                 continue
-            t = np.float64(tmap[v, u])
-            pe, po = phase_even[v, u], phase_odd[v, u]
             k = line[v, u]
-            z = np.float64(depth[v, u])
-            new, zn = k, depth[v, u]
-            while new >= 1 and _below_floor(t, new, z, pe, po, line_start, ray_norm2[v, u],
-                                            ray_dot_centre[v, u], centre_norm2, law_offset,
-                                            law_coeffs, reflectance_max, tolerance_us):
-                zk = _depth_of_line(f32(new - 1), ray_a[v, u], ray_b[v, u], centre32,
-                                    inv_focal32, alpha32, beta32)
-                if not (zk > 0 and zk < np.inf):
-                    break
-                new -= 1
-                zn = zk
-                z = np.float64(zk)
+            new, zn, shift = _floor_line(
+                np.float64(tmap[v, u]), k, depth[v, u], phase_even[v, u], phase_odd[v, u],
+                line_start, ray_norm2[v, u], ray_dot_centre[v, u], centre_norm2,
+                law_offset, law_coeffs, reflectance_max, tolerance_us, ray_a[v, u],
+                ray_b[v, u], centre32, inv_focal32, alpha32, beta32)
             if new == k:
                 continue
-            pk = np.float64(po if k % 2 else pe)
-            pn = np.float64(po if new % 2 else pe)
-            resid[v, u] = f32(np.float64(resid[v, u])
-                              + (line_start[k] + pk) - (line_start[new] + pn))
+            resid[v, u] = f32(np.float64(resid[v, u]) + shift)
             line[v, u] = new
             depth[v, u] = zn
             if gated:
@@ -470,6 +482,8 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
     lines = line_start.size
     inv_period = 1.0 / line_period_us
     inv_focal = 1.0 / line_focal
+    centre32, inv_focal32 = np.float32(line_centre), np.float32(inv_focal)
+    alpha32, beta32 = np.float32(alpha), np.float32(beta)
     changed = 0
     for b in range(layer_bin.size):
         target = layer_bin[b]
@@ -509,20 +523,12 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
                                     alpha, beta)
                 zs = np.float32(zz) if zz > 0.0 else np.float32(np.nan)
                 if floor:
-                    t = np.float64(tmap[v, u])
-                    pe, po = phase_even[v, u], phase_odd[v, u]
-                    while ki >= 1 and zs > 0 and _below_floor(
-                            t, ki, np.float64(zs), pe, po, line_start, ray_norm2[v, u],
-                            ray_dot_centre[v, u], centre_norm2, law_offset, law_coeffs,
-                            reflectance_max, tolerance_us):
-                        zk = _depth_of_line(np.float64(ki - 1), ray_a[v, u], ray_b[v, u],
-                                            line_centre, inv_focal, alpha, beta)
-                        if not (zk > 0.0 and zk < np.inf):
-                            break
-                        r += ((line_start[ki] + np.float64(po if ki % 2 else pe))
-                              - (line_start[ki - 1] + np.float64(pe if ki % 2 else po)))
-                        ki -= 1
-                        zs = np.float32(zk)
+                    ki, zs, shift = _floor_line(
+                        np.float64(tmap[v, u]), ki, zs, phase_even[v, u], phase_odd[v, u],
+                        line_start, ray_norm2[v, u], ray_dot_centre[v, u], centre_norm2,
+                        law_offset, law_coeffs, reflectance_max, tolerance_us, ray_a[v, u],
+                        ray_b[v, u], centre32, inv_focal32, alpha32, beta32)
+                    r += shift
                 if ki != line[v, u]:
                     changed += 1
                 line[v, u] = ki

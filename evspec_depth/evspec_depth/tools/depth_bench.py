@@ -31,6 +31,7 @@ The last stdout line is the JSON.
 """
 
 import argparse
+import copy
 import os
 import subprocess
 import sys
@@ -94,8 +95,6 @@ def simulate(calib, scene, distance_m, frames, seed):
     they decode completely only with the state the earlier frames left: the fourth item,
     a copy of the decoder before this frame, for the timed decode to start from.
     """
-    import copy
-
     from evspec_driver.core.evt3 import Evt3Decoder
     from evspec_driver.core.virtual_rig import VirtualRig
     rig = VirtualRig(scene, calib, seed=seed, encode=True,
@@ -114,8 +113,6 @@ def bench_scans(estimator, scans, warmup, repeats):
     """Time depth alone and decode + depth + messages per scan; return the timing dict."""
     from builtin_interfaces.msg import Time
     from std_msgs.msg import Header
-
-    import copy
 
     from evspec_depth import conversions as conv
     g = estimator.geometry
