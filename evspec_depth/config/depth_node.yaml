@@ -11,6 +11,7 @@ evspec_depth:
     refine_half_window: 5
     outlier_filter: true
     min_support: 1
+    surface_support_lines: 1.0
     per_pixel_latency: true
     layer_split: true
     envelope: true

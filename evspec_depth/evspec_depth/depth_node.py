@@ -53,7 +53,7 @@ LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'envelope', 'envelope_radius_px', 'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
-                   'pixel_floor_tolerance_us')
+                   'pixel_floor_tolerance_us', 'surface_support_lines')
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
 THROTTLE_S = 5.0
 INTAKE_PACKETS = 4000             # 4 s of 1 ms packets
@@ -204,6 +204,11 @@ class DepthNode(Node):
                                                       d.pixel_floor_tolerance_us, 0.0, 100.0,
                                                       'per-pixel latency allowed below the '
                                                       'floor (timing jitter) [us]'),
+            'surface_support_lines': declare_float(self, 'surface_support_lines',
+                                                   d.surface_support_lines, 0.0, 10.0,
+                                                   'outlier filter: min_support neighbours '
+                                                   "within this many lines of the pixel's "
+                                                   'surface; 0 = off [lines]'),
         }
         backend = declare_str(self, 'backend', '', 'depth kernels: numba, numpy or empty '
                               '(auto)', read_only=True)

@@ -690,6 +690,77 @@ def support_count(line, jump, out):
 
 
 @_jit
+def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support, rows):
+    """Drop pixels with fewer than ``min_support`` 8-neighbours on their own surface.
+
+    A neighbour ``dv`` rows below counts when its line is within ``tolerance_lines`` of
+    ``ℓ + dv · row_slope`` (the line it would show at the pixel's depth, to first order;
+    ``row_slope`` (H, W) float32 [lines per row], the column step is < 0.03 lines and
+    left out). ``line`` / ``depth`` (H, W) float32, NaN = none, filtered in place (every
+    pixel tested on the unfiltered lines); ``rows`` (3, W + 2) float32 scratch: three
+    unfiltered rows of lines in a ring, ``inf`` for none and in the pads (so a missing
+    neighbour is infinitely far: with one neighbour needed, the nearest of the eight
+    decides — min and compare, vectorised). Returns the pixels dropped. Numpy twin:
+    :func:`..lines.surface_support_filter`.
+    """
+    height, width = line.shape
+    inf32 = np.float32(np.inf)
+    nan32 = np.float32(np.nan)
+    tol = np.float32(tolerance_lines)
+    rows[:] = inf32
+    weak_row = np.empty(width, np.bool_)
+    for u in range(width):
+        k = line[0, u]
+        rows[0, u + 1] = k if k == k else inf32
+    rejected = 0
+    for v in range(height):
+        above = rows[(v + 2) % 3]
+        here = rows[v % 3]
+        below = rows[(v + 1) % 3]
+        if v + 1 < height:
+            for u in range(width):
+                k = line[v + 1, u]
+                below[u + 1] = k if k == k else inf32
+        else:
+            below[:] = inf32
+        slope = row_slope[v]
+        row_rejected = 0
+        if min_support == 1:
+            for u in range(width):
+                k = here[u + 1]
+                up = k - slope[u]
+                down = k + slope[u]
+                nearest = min(abs(above[u] - up), abs(above[u + 1] - up),
+                              abs(above[u + 2] - up), abs(here[u] - k), abs(here[u + 2] - k),
+                              abs(below[u] - down), abs(below[u + 1] - down),
+                              abs(below[u + 2] - down))
+                weak = (k < inf32) & ~(nearest <= tol)
+                weak_row[u] = weak
+                row_rejected += np.int32(weak)
+        else:
+            for u in range(width):
+                k = here[u + 1]
+                up = k - slope[u]
+                down = k + slope[u]
+                n = (np.int32(abs(above[u] - up) <= tol)
+                     + np.int32(abs(above[u + 1] - up) <= tol)
+                     + np.int32(abs(above[u + 2] - up) <= tol)
+                     + np.int32(abs(here[u] - k) <= tol) + np.int32(abs(here[u + 2] - k) <= tol)
+                     + np.int32(abs(below[u] - down) <= tol)
+                     + np.int32(abs(below[u + 1] - down) <= tol)
+                     + np.int32(abs(below[u + 2] - down) <= tol))
+                weak = (k < inf32) & (n < min_support)
+                weak_row[u] = weak
+                row_rejected += np.int32(weak)
+        for u in range(width if row_rejected else 0):     # rare: scalar
+            if weak_row[u]:
+                line[v, u] = nan32
+                depth[v, u] = nan32
+        rejected += row_rejected
+    return rejected
+
+
+@_jit
 def finalize(line_int, fit, support, min_support, analytic, line_centre, line_focal, alpha,
              beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
              min_depth, max_depth, out_line, out_depth):

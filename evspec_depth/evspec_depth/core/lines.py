@@ -16,6 +16,9 @@
   than half a line period).
 - :func:`support_count`: 8-neighbours on the same surface, the outlier filter's input (a
   background-activity event decodes to a random line and has none).
+- :func:`surface_support_filter`: the outlier filter's second test, after the fit:
+  8-neighbours whose depth lies within a fraction of a line of the pixel's (a 1 px wire
+  pixel decoded lines late beside the wire's right ones has none).
 """
 
 import numpy as np
@@ -313,3 +316,50 @@ def support_count(line, jump=3, backend=None):
             count += (nb >= 0) & (np.abs(nb - line) <= jump)
     out[:] = np.where(valid, count, 0)
     return out
+
+
+def line_row_slope(geometry, depth_m=1.0):
+    """Lines per camera row at ``depth_m`` (H, W) float32: the climb of a frontal surface.
+
+    Central differences of :func:`.surface_envelope.line_at_depth` (one-sided at the
+    first and last rows); 0.93–1.38 on the portable rig, within ±0.05 of it over 0.3–2 m.
+    """
+    from .surface_envelope import line_at_depth
+    line = line_at_depth(geometry, np.full(geometry.shape, float(depth_m)))
+    slope = np.gradient(line, axis=0)
+    return np.ascontiguousarray(np.nan_to_num(slope, nan=0.0), np.float32)
+
+
+def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
+                           backend=None):
+    """Drop pixels with fewer than ``min_support`` 8-neighbours on their own surface.
+
+    A neighbour ``dv`` rows away counts when its line is within ``tolerance_lines`` of
+    ``ℓ + dv · row_slope`` — to first order the line it would show at the pixel's depth
+    (``row_slope`` from :func:`line_row_slope`; the column step, < 0.03 lines, is left
+    out). :func:`support_count` compares integer lines within ``jump`` (3) lines, blind to
+    the ≈ 1.1 lines per row a surface climbs along a column; this test follows it, so a
+    1 px wire pixel decoded 2–4 lines late (a dim, mixed pixel beside its correctly
+    decoded wire neighbours) finds no support. ``line`` / ``depth`` (H, W) float32
+    [lines, m], NaN = none, filtered in place; every pixel is tested on the unfiltered
+    lines. Returns the number of pixels dropped.
+    """
+    if resolve_backend(backend) == 'numba':
+        rows = np.empty((3, line.shape[1] + 2), np.float32)
+        return int(numba_kernels().surface_support_filter(
+            line, depth, row_slope, float(tolerance_lines), int(min_support), rows))
+    tol = np.float32(tolerance_lines)
+    height, width = line.shape
+    padded = np.pad(line, 1, constant_values=np.nan)
+    count = np.zeros(line.shape, np.int32)
+    with np.errstate(invalid='ignore'):
+        for dv in (-1, 0, 1):
+            expected = line + row_slope * np.float32(dv) if dv else line
+            for du in (-1, 0, 1):
+                if dv or du:
+                    nb = padded[1 + dv:1 + dv + height, 1 + du:1 + du + width]
+                    count += np.abs(nb - expected) <= tol
+    weak = np.isfinite(line) & (count < min_support)
+    line[weak] = np.nan
+    depth[weak] = np.nan
+    return int(np.count_nonzero(weak))

@@ -55,7 +55,9 @@ class DepthConfig:
     ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
     split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
     rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit;
-    ``outlier_filter`` + ``min_support``: neighbours a pixel needs; ``min_depth_m`` /
+    ``outlier_filter`` + ``min_support``: neighbours a pixel needs, within
+    ``refine_jump_lines`` integer lines and then (``surface_support_lines`` > 0) within that
+    many lines' worth of depth (:func:`.lines.surface_support_filter`); ``min_depth_m`` /
     ``max_depth_m``: valid depth range; ``backend``: ``numba``/``numpy``/None (auto).
     """
 
@@ -78,6 +80,7 @@ class DepthConfig:
     refine_reject_lines: float = 0.75
     outlier_filter: bool = True
     min_support: int = 1
+    surface_support_lines: float = 1.0
     min_depth_m: float = 0.2
     max_depth_m: float = 3.0
     backend: str = None
@@ -93,6 +96,7 @@ class DepthConfig:
             'pixel_floor_tolerance_us': (0.0, 100.0),
             'refine_half_window': (1, 50), 'refine_jump_lines': (1, 50),
             'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
+            'surface_support_lines': (0.0, 10.0),
             'min_depth_m': (0.01, 100.0), 'max_depth_m': (0.02, 1000.0),
         }
         counts = {f.name for f in fields(self) if f.type is int}    # pixels, rows, lines
@@ -132,6 +136,7 @@ class DepthResult:
     (NaN = none); ``line_integer`` int32 decoded line (-1 = none); ``time_us`` float32 time
     map [µs since the origin]; ``latency_us`` float32 latency field [µs]; ``stats``: pixel
     counts (``pixels_with_events``, ``decoded``, ``refined``, ``rejected_support``,
+    ``rejected_surface``,
     ``valid``) and ``ms``: per-stage timings [ms].
     """
 
@@ -243,6 +248,7 @@ class DepthEstimator:
         self._scratch = None
         self._uniform_starts = ln._uniform_starts(self.geometry)
         self._monotone = se.line_depth_monotonicity(self.geometry)
+        self._row_slope = ln.line_row_slope(self.geometry)
         self.row_complete_us = self._row_completion_us()
 
     ROW_LATENCY_MARGIN_US = 1000.0
@@ -506,13 +512,20 @@ class DepthEstimator:
             t = time.perf_counter()
             line, depth, rejected = self.finalize(line_int, fit, support)
             valid = int(np.count_nonzero(np.isfinite(depth)))
+        off_surface = 0
+        if support > 0 and c.surface_support_lines > 0:
+            off_surface = ln.surface_support_filter(line, depth, self._row_slope,
+                                                    c.surface_support_lines, support,
+                                                    self.backend)
+            valid -= off_surface
         ms['finalize'] = 1e3 * (time.perf_counter() - t)
         ms['depth'] = sum(ms.values())
         if pixels_with_events is None:
             pixels_with_events = int(np.count_nonzero(np.isfinite(tmap)))
         stats = {'pixels_with_events': int(pixels_with_events),
                  'decoded': int(np.count_nonzero(line_int >= 0)),
-                 'rejected_support': int(rejected), 'layer_blocks': int(layer_blocks),
+                 'rejected_support': int(rejected), 'rejected_surface': int(off_surface),
+                 'layer_blocks': int(layer_blocks),
                  'layer_relabelled': int(relabelled), 'envelope_moved': int(moved),
                  'floor_moved': int(floor_moved),
                  'valid': int(valid),

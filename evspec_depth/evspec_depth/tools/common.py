@@ -58,6 +58,10 @@ def add_depth_options(parser):
     tolerance = DepthConfig.pixel_floor_tolerance_us
     parser.add_argument('--pixel-floor-tolerance-us', type=float, default=tolerance,
                         help=f'µs below the floor a pixel may fire (default {tolerance})')
+    surface = DepthConfig.surface_support_lines
+    parser.add_argument('--surface-support-lines', type=float, default=surface,
+                        help='outlier filter: neighbours within this many lines of the '
+                             f'pixel\'s surface (0 = off; default {surface})')
     parser.add_argument('--backend', choices=('numba', 'numpy'), default=None,
                         help='depth kernels (default: numba when installed)')
 
@@ -74,6 +78,8 @@ def depth_config(args, **overrides):
                   pixel_floor=not getattr(args, 'no_pixel_floor', False),
                   pixel_floor_tolerance_us=getattr(args, 'pixel_floor_tolerance_us',
                                                    DepthConfig.pixel_floor_tolerance_us),
+                  surface_support_lines=getattr(args, 'surface_support_lines',
+                                                DepthConfig.surface_support_lines),
                   reflectance_max=args.reflectance_max, backend=args.backend)
     values.update(overrides)
     return DepthConfig(**values).validated()
