@@ -17,8 +17,8 @@
 - :func:`support_count`: 8-neighbours on the same surface, the outlier filter's input (a
   background-activity event decodes to a random line and has none).
 - :func:`surface_support_filter`: the outlier filter's second test, after the fit:
-  8-neighbours whose depth lies within a fraction of a line of the pixel's (a 1 px wire
-  pixel decoded lines late beside the wire's right ones has none).
+  8-neighbours within a line of the line they would show at the pixel's depth (a 1 px
+  wire pixel decoded lines late beside the wire's right ones has none).
 """
 
 import numpy as np
