@@ -22,14 +22,23 @@ def test_depth_of_the_live_virtual_plane(ros):
     client.create_subscription(Image, 'depth/image', got['image'].append, SENSOR_QOS)
     client.create_subscription(PointCloud2, 'depth/points', got['points'].append, SENSOR_QOS)
     client.create_subscription(CameraInfo, 'depth/camera_info', got['info'].append, SENSOR_QOS)
-    assert ros.spin_until(lambda: len(got['image']) >= 2 and got['points'] and got['info'],
-                          40.0), dict(depth.counters)
+
+    def fill(message):
+        return float(np.isfinite(conv.image_to_numpy(message)).mean())
+
+    # a scan is whole unless packets were lost on the way (best-effort transport under
+    # load: counted by seq gap) or the subscription matched mid-scan (the first one)
+    assert ros.spin_until(lambda: len(got['image']) >= 2 and got['points'] and got['info']
+                          and fill(got['image'][-1]) > 0.95, 40.0), \
+        (dict(depth.counters), [round(fill(m), 3) for m in got['image']])
+    for message in got['image'][1:]:
+        assert fill(message) > 0.95 or depth.counters['lost_packets'] > 0, \
+            (fill(message), dict(depth.counters))
     image = got['image'][-1]
     assert image.encoding == '32FC1' and (image.width, image.height) == (640, 480)
     assert image.header.frame_id == 'evspec_camera_optical_frame'
     z = conv.image_to_numpy(image)
     valid = np.isfinite(z)
-    assert valid.mean() > 0.95, valid.mean()
     assert abs(float(np.median(z[valid])) - PLANE_M) < 0.003
     assert float(np.sqrt(np.mean((z[valid] - PLANE_M) ** 2))) < 0.005
     points = got['points'][-1]
