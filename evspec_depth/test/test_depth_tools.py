@@ -119,6 +119,24 @@ def test_depth_eval_quick(tmp_path, capsys):
     assert 'Table I' in (tmp_path / 'depth_eval.md').read_text()
 
 
+def test_depth_eval_rows_are_means_over_seeds(tmp_path, capsys):
+    from evspec_depth.tools import depth_eval
+    assert depth_eval.main(['--scenes', 'branch', '--distances', '0.5', '--ambient', 'low',
+                            '--seeds', '0', '1', '--no-baseline', '--out',
+                            str(tmp_path)]) == 0
+    payload = last_json(capsys)
+    row, = payload['scenes']
+    assert row['seeds'] == [0, 1] and payload['seeds'] == [0, 1]
+    per_seed = row['per_seed']['rmse_cm']
+    assert len(per_seed) == 2 and per_seed[0] != per_seed[1]     # two different branches
+    assert row['rmse_cm'] == pytest.approx(np.mean(per_seed))
+    assert row['fill_rate'] == pytest.approx(np.mean(row['per_seed']['fill_rate']))
+    low = payload['summary']['low']
+    assert low['rmse_cm_max'] == pytest.approx(row['rmse_cm'])
+    assert low['rmse_cm_max_single_seed'] == pytest.approx(max(per_seed))
+    assert 'mean of 2 seeds' in (tmp_path / 'depth_eval.md').read_text()
+
+
 def test_depth_bench_quick(capsys):
     from evspec_depth.tools import depth_bench
     assert depth_bench.main(['--quick']) == 0

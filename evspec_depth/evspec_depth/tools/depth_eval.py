@@ -15,7 +15,14 @@ Ambient: ``low`` = 300 lx (the rig's indoor default), ``bright`` = 3000 lx (``--
 II) and ``OUT/depth_eval.json``; prints the tables, then the JSON as the last line:
 ``{"scenes": [{name, distance_m, ambient, ambient_lux, rmse_cm, chamfer_cm,
 rmse_unaligned_cm, fill_rate, wire_completeness, ..., baseline: {same keys}}], ...}``.
-``--quick``: plane and wire_globe at 0.5 m, low light only (for tests).
+``--seeds``: every cell runs once per seed (default 0–4) — the seed draws the branch's
+shape and every noise of the rig (threshold mismatch, jitter, shot noise) — and its row
+holds the mean over the seeds of every metric (``per_seed``: each seed's ``rmse_cm``,
+``fill_rate``, ``wire_completeness``); the summary compares the means (bright vs low of the
+same cell) and also reports the worst single seed. One seed's figures move by up to 0.3 cm
+on the branch at 1 m (its low-light RMSE reads 1.07–1.41 cm over seeds 0–4), so a single
+seed cannot tell a bright-light loss from the draw.
+``--quick``: plane and wire_globe at 0.5 m, low light only, seed 0 (for tests).
 """
 
 import argparse
@@ -30,6 +37,8 @@ from evspec_depth.tools.common import add_depth_options, depth_config, fail, pri
 
 LAB_SCENES = ('plane', 'branch', 'statue', 'wire_globe', 'wire_lamp')
 DISTANCES_M = (0.5, 1.0)
+SEEDS = (0, 1, 2, 3, 4)
+PER_SEED_KEYS = ('rmse_cm', 'fill_rate', 'wire_completeness')
 KEYS = ('rmse_cm', 'chamfer_cm', 'rmse_unaligned_cm', 'chamfer_unaligned_cm',
         'depth_rmse_cm', 'fill_rate', 'wire_completeness')
 
@@ -43,7 +52,10 @@ def build_parser():
                         choices=('low', 'bright'))
     parser.add_argument('--low-lux', type=float, default=300.0)
     parser.add_argument('--bright-lux', type=float, default=3000.0)
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seeds', nargs='+', type=int, default=list(SEEDS),
+                        help='scene + noise seeds; each row is their mean (default 0-4)')
+    parser.add_argument('--seed', type=int, default=None,
+                        help='one seed only (the same as --seeds SEED)')
     parser.add_argument('--no-baseline', action='store_true', help='skip StereoSGBM')
     parser.add_argument('--quick', action='store_true',
                         help='plane + wire_globe at 0.5 m, low light (tests)')
@@ -102,6 +114,21 @@ def evaluate_scene(estimator, calib, name, distance_m, ambient_lux, seed, baseli
     return ours, base, info
 
 
+def _mean_metrics(runs):
+    """Mean over seeds of each numeric metric (over the seeds that have it; else as is)."""
+    out = {}
+    for key, first in runs[0].items():
+        values = [r.get(key) for r in runs]
+        numbers = [v for v in values if _is_number(v)]
+        out[key] = float(np.mean(numbers)) if numbers else first
+    return out
+
+
+def _is_number(value):
+    return isinstance(value, (int, float, np.integer, np.floating)) and \
+        not isinstance(value, bool)
+
+
 def _fmt(value, digits=2):
     if value is None:
         return '–'
@@ -115,7 +142,9 @@ def markdown_tables(rows):
         sub = [r for r in rows if r['ambient'] == ambient]
         lux = sub[0]['ambient_lux']
         distances = list(dict.fromkeys(r['distance_m'] for r in sub))
-        lines.append(f'### Table I — depth accuracy, {ambient} ambient ({lux:g} lx)')
+        seeds = sub[0].get('seeds', [])
+        over = f', mean of {len(seeds)} seeds' if len(seeds) > 1 else ''
+        lines.append(f'### Table I — depth accuracy, {ambient} ambient ({lux:g} lx){over}')
         lines.append('')
         head = '| object | method | ' + ' | '.join(
             f'RMSE {d:g} m [cm] | Chamfer {d:g} m [cm] | RMSE unaligned {d:g} m [cm]'
@@ -134,7 +163,7 @@ def markdown_tables(rows):
                 lines.append(f'| {name} | {method} | ' + ' | '.join(cells) + ' |')
         lines.append('')
         lines.append(f'### Table II — fill rate and thin-structure completeness, {ambient} '
-                     f'ambient ({lux:g} lx)')
+                     f'ambient ({lux:g} lx){over}')
         lines.append('')
         head = '| object | method | ' + ' | '.join(
             f'fill {d:g} m | thin complete {d:g} m' for d in distances) + ' |'
@@ -160,6 +189,10 @@ def run(args):
     from evspec_driver.core.calibration import load_calibration
     if args.quick:
         args.scenes, args.distances, args.ambient = ['plane', 'wire_globe'], [0.5], ['low']
+    if args.seed is not None:
+        args.seeds = [args.seed]
+    if args.quick:
+        args.seeds = [0]
     calib = load_calibration(args.calib)
     estimator = DepthEstimator(calib, depth_config(args))
     lux = {'low': args.low_lux, 'bright': args.bright_lux}
@@ -167,40 +200,56 @@ def run(args):
     for ambient in args.ambient:
         for name in args.scenes:
             for d in args.distances:
-                t0 = time.perf_counter()
-                ours, base, info = evaluate_scene(estimator, calib, name, d, lux[ambient],
-                                                  args.seed, not args.no_baseline)
+                runs = []
+                for seed in args.seeds:
+                    t0 = time.perf_counter()
+                    ours, base, info = evaluate_scene(estimator, calib, name, d, lux[ambient],
+                                                      seed, not args.no_baseline)
+                    runs.append((ours, base, info))
+                    print(f'{name:10s} {d:.1f} m {ambient:6s} seed {seed}: rmse '
+                          f'{_fmt(ours["rmse_cm"], 3)} cm (SGBM '
+                          f'{_fmt(base and base["rmse_cm"], 3)}), chamfer '
+                          f'{_fmt(ours["chamfer_cm"], 3)}, fill {_fmt(ours["fill_rate"], 3)}, '
+                          f'thin {_fmt(ours["wire_completeness"], 3)} '
+                          f'[{time.perf_counter() - t0:.1f} s]', flush=True)
                 row = {'name': name, 'distance_m': d, 'ambient': ambient,
-                       'ambient_lux': lux[ambient]}
-                row.update(ours)
-                row.update(info)
-                row['baseline'] = base
+                       'ambient_lux': lux[ambient], 'seeds': list(args.seeds)}
+                row.update(_mean_metrics([r[0] for r in runs]))
+                row.update(_mean_metrics([r[2] for r in runs]))
+                row['per_seed'] = {k: [r[0][k] for r in runs] for k in PER_SEED_KEYS}
+                row['baseline'] = None if args.no_baseline else \
+                    _mean_metrics([r[1] for r in runs])
                 rows.append(row)
-                print(f'{name:10s} {d:.1f} m {ambient:6s}: rmse {_fmt(ours["rmse_cm"], 3)} cm '
-                      f'(SGBM {_fmt(base and base["rmse_cm"], 3)}), chamfer '
-                      f'{_fmt(ours["chamfer_cm"], 3)}, fill {_fmt(ours["fill_rate"], 3)}, '
-                      f'thin {_fmt(ours["wire_completeness"], 3)} '
-                      f'[{time.perf_counter() - t0:.1f} s]', flush=True)
+                if len(runs) > 1:
+                    print(f'{name:10s} {d:.1f} m {ambient:6s} mean of {len(runs)}: rmse '
+                          f'{_fmt(row["rmse_cm"], 3)} cm, fill {_fmt(row["fill_rate"], 3)}, '
+                          f'thin {_fmt(row["wire_completeness"], 3)}', flush=True)
     summary = {}
     for ambient in args.ambient:
         sub = [r for r in rows if r['ambient'] == ambient]
-        summary[ambient] = {'rmse_cm_max': max(r['rmse_cm'] for r in sub),
-                            'fill_rate_min': min(r['fill_rate'] for r in sub)}
+        summary[ambient] = {
+            'rmse_cm_max': max(r['rmse_cm'] for r in sub),
+            'fill_rate_min': min(r['fill_rate'] for r in sub),
+            'rmse_cm_max_single_seed': max(max(r['per_seed']['rmse_cm']) for r in sub),
+            'fill_rate_min_single_seed': min(min(r['per_seed']['fill_rate']) for r in sub)}
     if 'low' in summary and 'bright' in summary:
-        ratios = []
+        ratios, seed_ratios = [], []
         for r in rows:
             if r['ambient'] != 'bright':
                 continue
             low = next(x for x in rows if x['ambient'] == 'low' and x['name'] == r['name']
                        and x['distance_m'] == r['distance_m'])
             ratios.append(r['rmse_cm'] / low['rmse_cm'] - 1.0)
+            seed_ratios += [b / a - 1.0 for a, b in zip(low['per_seed']['rmse_cm'],
+                                                        r['per_seed']['rmse_cm'])]
         summary['bright_rmse_change_max'] = max(ratios)
+        summary['bright_rmse_change_max_single_seed'] = max(seed_ratios)
     tables = markdown_tables(rows)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / 'depth_eval.md').write_text(tables + '\n')
     payload = {'scenes': rows, 'summary': summary, 'calibration': calib.name,
-               'seed': args.seed, 'config': estimator.config.__dict__,
+               'seeds': list(args.seeds), 'config': estimator.config.__dict__,
                'chamfer': 'mean of the two directed mean nearest-neighbour distances',
                'table': str(out / 'depth_eval.md')}
     (out / 'depth_eval.json').write_text(json.dumps(payload, default=_json_default,
