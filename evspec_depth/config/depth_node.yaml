@@ -29,6 +29,7 @@ evspec_depth:
     organized_cloud: true
     publish_points: true
     skip_when_behind: true          # false on bag replay: process every scan
+    drop_incomplete_scans: false    # true: never publish a scan that lost packets
     events_history: 100             # packets kept while busy; 500+ on bag replay
     event_camera_topic: event_camera/events
     backend: ''

@@ -75,6 +75,7 @@ class NodeConfig:
     organized_cloud: bool
     publish_points: bool
     skip_when_behind: bool
+    drop_incomplete_scans: bool
     events_history: int
     event_camera_topic: str
     backend: str
@@ -82,10 +83,14 @@ class NodeConfig:
 
 @dataclass
 class _Token:
-    """What the events callback remembers of a packet: header and receive time."""
+    """What the events callback remembers of a packet: header, receive time, losses.
+
+    ``after_loss``: packets before this one were lost (a sequence gap, or one dropped here).
+    """
 
     header: object
     received: float
+    after_loss: bool = False
 
 
 class DepthNode(Node):
@@ -241,6 +246,10 @@ class DepthNode(Node):
                                           'skip a completed scan when newer data waits '
                                           '(bounded latency live); false: every scan (bag '
                                           'replay)', read_only=True),
+            drop_incomplete_scans=declare_bool(self, 'drop_incomplete_scans', False,
+                                               'do not publish a scan that lost packets '
+                                               '(false: publish it, NaN where its events '
+                                               'were; counted either way)', read_only=True),
             events_history=declare_int(self, 'events_history', 100, 1, 10000,
                                        'packets the events reader keeps while the node is '
                                        'busy [packets]: small bounds the latency live '
@@ -291,11 +300,13 @@ class DepthNode(Node):
         try:
             words = packet_words(msg)
         except PacketFormatError as error:
+            self._loss_pending = True
             self.counters['bad_packets'] += 1
             self._warn('bad_packet', f'dropped an event packet: {error} '
                        f'({self.counters["bad_packets"]} so far)')
             return
         if msg.width and msg.height and (msg.width, msg.height) != (self.width, self.height):
+            self._loss_pending = True
             self.counters['geometry_mismatch'] += 1
             self._warn('geometry', f'dropped an event packet of {msg.width}x{msg.height}: '
                        f'the calibration {self.calibration.name!r} is '
@@ -305,6 +316,7 @@ class DepthNode(Node):
         self.counters['packets'] += 1
         if msg.seq and self._last_seq is not None and msg.seq > self._last_seq + 1:
             self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
+            self._loss_pending = True
         self._last_seq = int(msg.seq)
         now_ns = self.get_clock().now().nanoseconds
         jumped = self._last_clock_ns is not None and now_ns < self._last_clock_ns - CLOCK_JUMP_NS
@@ -317,25 +329,36 @@ class DepthNode(Node):
         try:
             events, triggers = self.decoder.decode(words.view('u1'), msg.encoding)
         except PacketError as error:
+            self._loss_pending = True
             self.counters['bad_packets'] += 1
             self._warn('bad_packet', f'dropped an event packet: {error}')
             return
+        after_loss, self._loss_pending = self._loss_pending, False
         with self._queue_ready:
             while self._intake and (len(self._intake) >= INTAKE_PACKETS
                                     or self._intake_events + events.size > INTAKE_EVENTS):
                 dropped = self._intake.popleft()
                 self._intake_events -= dropped[0].size
                 self.counters['dropped_packets'] += 1
-            self._intake.append((events, triggers, msg.header, received, jumped))
+                if self._intake:        # the next packet now follows a loss
+                    self._intake[0] = self._intake[0][:5] + (True,)
+                else:
+                    after_loss = True
+            self._intake.append((events, triggers, msg.header, received, jumped, after_loss))
             self._intake_events += events.size
             self._queue_ready.notify()
 
-    def _ingest(self, events, triggers, header, received, jumped):
-        """Cut one decoded packet's events into scans (worker thread)."""
+    def _ingest(self, events, triggers, header, received, jumped, after_loss):
+        """Cut one decoded packet's events into scans (worker thread).
+
+        ``after_loss``: packets before this one were lost — the scans it closes and the one
+        it continues miss events (``Scan.incomplete``).
+        """
         if jumped:
             self._reset('node time jumped back (bag loop?)')
+        token = _Token(header, received, after_loss)
         with self._stream_lock:
-            scans, reset = self.stream.push(events, triggers, _Token(header, received))
+            scans, reset = self.stream.push(events, triggers, token)
             if self.node_config.skip_when_behind and \
                     len(self._intake) > SKIP_BACKLOG_PACKETS and \
                     self.stream.assembler.drop_partial():
@@ -346,9 +369,12 @@ class DepthNode(Node):
             self.get_logger().warning('sensor time went backwards (bag loop or replay '
                                       'restart): scan state reset')
         for scan in scans:
+            if after_loss or any(getattr(t, 'after_loss', False) for t in scan.tokens):
+                scan.incomplete = True
             self._enqueue(scan)
 
     _last_seq = None
+    _loss_pending = False
 
     def _reset(self, why):
         """Drop the scan state (worker thread; the callback reset the decoder already)."""
@@ -429,6 +455,16 @@ class DepthNode(Node):
             self._warn('empty', f'scan {scan.index} has no events (projector off or '
                        'covered?)')
             return
+        if scan.incomplete:
+            self.counters['incomplete_scans'] += 1
+            dropping = self.node_config.drop_incomplete_scans
+            self._warn('incomplete', f'scan {scan.index} lost packets on the way '
+                       f'({self.counters["incomplete_scans"]} such scans, '
+                       f'{self.counters["lost_packets"]} packets lost so far): '
+                       + ('dropped' if dropping else 'its depth has holes where they were'))
+            if dropping:
+                self.counters['dropped_scans'] += 1
+                return
         t0 = time.perf_counter()
         if scan.origin_source == 'gap':
             with self._stream_lock:
@@ -494,7 +530,7 @@ class DepthNode(Node):
         for key in ('packets', 'lost_packets', 'bad_packets', 'geometry_mismatch',
                     'dropped_packets', 'dropped_scans', 'empty_scans', 'resets',
                     'processing_errors', 'camera_info_mismatch', 'bad_rgb',
-                    'incremental_dropped'):
+                    'incremental_dropped', 'incomplete_scans'):
             values[key] = self.counters[key]
         with self._stream_lock:
             values.update({f'scans_{k}': v for k, v in self.stream.assembler.counters.items()})

@@ -27,12 +27,13 @@ def test_depth_of_the_live_virtual_plane(ros):
         return float(np.isfinite(conv.image_to_numpy(message)).mean())
 
     # a scan is whole unless packets were lost on the way (best-effort transport under
-    # load: counted by seq gap) or the subscription matched mid-scan (the first one)
+    # load: a seq gap), and then it is counted (the start-up burst before the first
+    # trigger, joined mid-scan, is held back)
     assert ros.spin_until(lambda: len(got['image']) >= 2 and got['points'] and got['info']
                           and fill(got['image'][-1]) > 0.95, 40.0), \
         (dict(depth.counters), [round(fill(m), 3) for m in got['image']])
-    for message in got['image'][1:]:
-        assert fill(message) > 0.95 or depth.counters['lost_packets'] > 0, \
+    for message in got['image']:
+        assert fill(message) > 0.95 or depth.counters['incomplete_scans'] > 0, \
             (fill(message), dict(depth.counters))
     image = got['image'][-1]
     assert image.encoding == '32FC1' and (image.width, image.height) == (640, 480)
@@ -149,3 +150,60 @@ def test_a_stalled_worker_bounds_the_intake_and_counts_the_drops(ros, plane_fram
     assert depth._intake_events == sum(sizes) <= 30_000
     assert depth.counters['dropped_packets'] == len(payloads) - len(sizes) > 0
     assert depth.counters['packets'] == len(payloads) and depth.counters['bad_packets'] == 0
+
+
+def test_a_scan_that_lost_packets_is_flagged_and_optionally_dropped(ros, plane_frames):
+    from evspec_driver.core.events import EVENT_DTYPE, TRIGGER_DTYPE
+    from evspec_driver.core.evt3 import Evt3Encoder
+    from evspec_driver.core.packets import EventPacketizer
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    first = [c.payload for c in packetizer.feed(frames[0].events, frames[0].triggers)]
+    rest = [c.payload for c in packetizer.feed(frames[1].events, frames[1].triggers)]
+    rest += [c.payload for c in packetizer.flush()]
+    trig = np.zeros(1, TRIGGER_DTYPE)       # the next frame's trigger closes the second scan
+    trig['t'], trig['p'] = 5000 + 2 * 16667, 1
+    closing = Evt3Encoder(640, 480).encode(np.zeros(0, EVENT_DTYPE), trig)
+    payloads = first + rest + [closing]
+    withheld = len(first) // 2               # a packet in the middle of the first scan
+    for drop in (False, True):
+        depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
+            Parameter('drop_incomplete_scans', value=drop),
+            Parameter('skip_when_behind', value=False)]))
+        for seq, payload in enumerate(payloads):
+            if seq != withheld:
+                depth._on_events(_packet(payload, seq=seq))
+        c = depth.counters
+        assert ros.spin_until(lambda: c['scans'] + c['dropped_scans'] >= 2, 20.0), dict(c)
+        ros.spin_for(0.2)
+        assert c['lost_packets'] == 1 and c['incomplete_scans'] == 1, dict(c)
+        assert c['processing_errors'] == 0
+        if drop:
+            assert c['scans'] == 1 and c['dropped_scans'] == 1, dict(c)
+        else:
+            assert c['scans'] == 2 and c['dropped_scans'] == 0, dict(c)
+
+
+def test_a_node_joining_a_running_stream_waits_for_its_first_trigger(ros, plane_frames):
+    # the packets before the first trigger hold the end of a scan whose origin the node
+    # could only guess (from a nominal depth): that burst is held back, counted, and the
+    # first depth published is the next, triggered scan's
+    from evspec_driver.core.packets import EventPacketizer
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    payloads = [c.payload for f in frames for c in packetizer.feed(f.events, f.triggers)]
+    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
+        Parameter('skip_when_behind', value=False)]))
+    client = ros.add(Node('join_client', context=ros.context))
+    images = []
+    client.create_subscription(Image, 'depth/image', images.append, SENSOR_QOS)
+    assert ros.spin_until(lambda: depth.count_subscribers('depth/image') > 0, 10.0)
+    start = 3                                # packets 0-2 went out before it subscribed
+    for seq, payload in enumerate(payloads[start:], start):
+        depth._on_events(_packet(payload, seq=seq))
+    assert ros.spin_until(lambda: images, 20.0), dict(depth.counters)
+    assert depth.stream.assembler.counters['startup_bursts_skipped'] == 1
+    c = depth.counters
+    assert c['scans'] == 1 and c['incomplete_scans'] == 0 and c['lost_packets'] == 0, dict(c)
+    z = conv.image_to_numpy(images[0])
+    assert abs(float(np.nanmedian(z)) - 0.7) < 0.005

@@ -16,7 +16,12 @@ of the frame is blanking. :class:`ScanAssembler` cuts the stream into scans:
   least ``active_events_per_bin`` events is active, ``gap_us`` of inactive bins separate
   scans. Its origin is estimated from the first active bin (``origin_source='gap'``) and
   refined by :func:`.origin.refine_origin`; :meth:`ScanAssembler.lock_phase` then locks the
-  following scans to it (``locked``), exactly like missing triggers.
+  following scans to it (``locked``), exactly like missing triggers. With
+  ``use_triggers`` the first ``STARTUP_BURSTS`` bursts seen before any trigger (after a
+  start or a reset) are not handed on (``startup_bursts_skipped``): the next frame's
+  trigger will give the true origin, while a burst's origin rests on a guessed depth
+  (``nominal_depth_m``; a plane at 0.7 m read 1.04–1.07 m on the scan that opened a
+  running stream) — a stream that shows no trigger by then is treated as trigger-less.
 
 Rig states (:class:`RigTimeline`) tell which projector mode held at a sensor time: a scan
 whose origin falls in a non-SCAN state (a FLASH of a spectral sweep also raises triggers)
@@ -43,7 +48,9 @@ class Scan:
     time (-1 = none); ``tokens``: what the caller passed with the pushes that carried this
     scan's events (packet headers), in order; ``index``: running scan number;
     ``partial``: what the assembler's ``accumulator`` built from the events as they came
-    (a per-packet time map; None without one).
+    (a per-packet time map; None without one); ``incomplete``: set by a caller that knows
+    data of the scan was lost on the way (a gap in the packets' sequence numbers), False
+    otherwise.
 
     ``events`` may be given as the list of the packets' chunks: they are joined on the
     first read of :attr:`events`, not at the close. Joining a VGA scan (≈ 300 k packed
@@ -66,6 +73,7 @@ class Scan:
         self.t_last_us = int(t_last_us)
         self.tokens = list(tokens) if tokens is not None else []
         self.partial = partial
+        self.incomplete = False
 
     @property
     def events(self):
@@ -155,6 +163,9 @@ class _OpenScan:
 class ScanAssembler:
     """Cut a decoded event stream into scans (see the module docstring)."""
 
+    STARTUP_BURSTS = 2
+    """Bursts held back before the first trigger when ``use_triggers`` (module docstring)."""
+
     def __init__(self, frame_period_us=16667.0, active_scan_us=13000.0, scan_start_us=0.0,
                  tail_us=1000.0, use_triggers=True, trigger_channel=None,
                  missing_margin_us=500.0, gap_us=1500.0, bin_us=100.0,
@@ -176,7 +187,7 @@ class ScanAssembler:
         self.accumulator = accumulator
         self.counters = {'scans': 0, 'triggers': 0, 'not_scan': 0, 'empty_scans': 0,
                          'events_between_scans': 0, 'resets': 0, 'truncated_scans': 0,
-                         'missed_triggers': 0}
+                         'missed_triggers': 0, 'startup_bursts_skipped': 0}
         self.reset()
 
     # --- state -----------------------------------------------------------------------
@@ -191,6 +202,8 @@ class ScanAssembler:
         self._gap_chunks = []
         self._gap_tokens = []
         self._gap_count = 0
+        self._trigger_seen = False
+        self._bursts_before_trigger = 0
         self._next_index = getattr(self, '_next_index', 0)
 
     @property
@@ -236,6 +249,8 @@ class ScanAssembler:
             reset = True
         last = [int(a[-1]) for a in (events['t'][-1:], trig_t[-1:]) if a.size]
         now = max(last) if last else self._last_time
+        if trig_t.size:
+            self._trigger_seen = True
         if self._lock_origin is not None or trig_t.size:
             scans = self._push_origins(events, trig_t, token)
         else:
@@ -415,6 +430,11 @@ class ScanAssembler:
         origin, source = int(start), 'gap'
         if self.timeline.mode_at(origin) != PROJECTOR_SCAN:
             self.counters['not_scan'] += 1
+            return []
+        if self.use_triggers and not self._trigger_seen and \
+                self._bursts_before_trigger < self.STARTUP_BURSTS:
+            self._bursts_before_trigger += 1
+            self.counters['startup_bursts_skipped'] += 1
             return []
         self.counters['scans'] += 1
         index = self._next_index
