@@ -108,6 +108,47 @@ def test_flash_states_are_not_scans_and_time_going_back_resets():
     assert reset and asm.resets == 1
 
 
+def test_a_state_that_arrives_after_its_trigger_is_honoured_at_the_close():
+    # the SCAN state ending a sweep travels on another topic than the events: when a
+    # trigger finds only an inherited FLASH state (begun long before, nothing later
+    # known), the scan opens tentatively (no per-packet work) and the timeline decides at
+    # its close
+    events, triggers = synthetic_frames(3)
+    for late_state in (True, False):
+        timeline = RigTimeline()
+        timeline.add(0, PROJECTOR_FLASH)            # the sweep's last flash
+        opened = []
+        asm = ScanAssembler(timeline=timeline, accumulator=lambda origin: opened.append(
+            origin))
+        scans = []
+        for k, start in enumerate(range(0, int(events['t'][-1]) + 1, 1000)):
+            chunk = events[(events['t'] >= start) & (events['t'] < start + 1000)]
+            trig = triggers[(triggers['t'] >= start) & (triggers['t'] < start + 1000)]
+            scans += asm.push(chunk, trig)[0]
+            if k == 3 and late_state:
+                timeline.add(1000, PROJECTOR_SCAN)  # 3 ms after the scan's trigger
+        scans += asm.flush()
+        if late_state:
+            assert [s.origin_us for s in scans] == [1000, 1000 + PERIOD, 1000 + 2 * PERIOD]
+            assert scans[0].event_count > 2900 and asm.counters['not_scan'] == 0
+            assert opened == [1000 + PERIOD, 1000 + 2 * PERIOD]  # the tentative one: none
+        else:
+            assert scans == [] and asm.counters['not_scan'] == 3 and opened == []
+
+
+def test_a_flash_with_its_own_state_is_dropped_at_its_trigger():
+    events, triggers = synthetic_frames(2)
+    timeline = RigTimeline()
+    timeline.add(0, PROJECTOR_SCAN)
+    timeline.add(1000 + PERIOD - 200, PROJECTOR_FLASH)   # announced just before its trigger
+    opened = []
+    asm = ScanAssembler(timeline=timeline, accumulator=opened.append)
+    scans = feed(asm, events, triggers) + asm.flush()
+    assert [s.origin_us for s in scans] == [1000] and opened == [1000]
+    assert asm.counters['not_scan'] == 1
+    assert timeline.known_at(1000 + PERIOD, 500) and not timeline.known_at(1000 + PERIOD, 100)
+
+
 def test_an_empty_scan_is_counted():
     asm = ScanAssembler()
     trig = np.zeros(2, TRIGGER_DTYPE)

@@ -25,9 +25,13 @@ of the frame is blanking. :class:`ScanAssembler` cuts the stream into scans:
 
 Rig states (:class:`RigTimeline`) tell which projector mode held at a sensor time: a scan
 whose origin falls in a non-SCAN state (a FLASH of a spectral sweep also raises triggers)
-is dropped and counted. Time going backwards by more than ``backwards_tolerance_us`` (a bag
-loop, a replay restart) resets the assembler; :attr:`ScanAssembler.resets` counts it.
-Pure numpy, no ROS.
+is dropped and counted. States and events travel on different topics, so the state that
+ends a sweep can arrive after the trigger of the first scan it covers: a trigger whose
+non-SCAN state is only *inherited* (it began more than ``missing_margin_us`` earlier and
+no later state is known yet) opens a tentative scan — no per-packet work — decided
+against the timeline again at its close. Time going backwards by more than
+``backwards_tolerance_us`` (a bag loop, a replay restart) resets the assembler;
+:attr:`ScanAssembler.resets` counts it. Pure numpy, no ROS.
 """
 
 import bisect
@@ -124,6 +128,17 @@ class RigTimeline:
             del self._modes[0]
             del self._powers[0]
 
+    def known_at(self, t_us, margin_us=0.0):
+        """Tell whether the state at ``t_us`` is settled (not merely inherited).
+
+        Settled: the state in force began at most ``margin_us`` before ``t_us``, or a later
+        state is already known.
+        """
+        if not self._times:
+            return False
+        i = bisect.bisect_right(self._times, int(t_us)) - 1
+        return i + 1 < len(self._times) or (i >= 0 and self._times[i] >= t_us - margin_us)
+
     def clear(self):
         self._times.clear()
         self._modes.clear()
@@ -153,6 +168,7 @@ class _OpenScan:
     def __init__(self, origin_us, source):
         self.origin_us = int(origin_us)
         self.source = source
+        self.tentative = False      # opened in an inherited non-SCAN state (module docstring)
         self.chunks = []
         self.tokens = []
         self.count = 0
@@ -318,7 +334,9 @@ class ScanAssembler:
             self._add_to_open(events[start:cut], token)
             start = cut
             if self._open is not None:
-                scans.append(self._finish(self._open))
+                done = self._finish(self._open)
+                if done is not None:
+                    scans.append(done)
                 self._open = None
             if source == 'trigger':
                 self.counters['triggers'] += 1
@@ -326,11 +344,15 @@ class ScanAssembler:
                 self._next_origin = boundary + self.frame_period_us
             else:
                 self._next_origin = synth + self.frame_period_us
+            tentative = False
             if self.timeline.mode_at(boundary) != PROJECTOR_SCAN:
-                self.counters['not_scan'] += 1
-                continue
+                if self.timeline.known_at(boundary, self.missing_margin_us):
+                    self.counters['not_scan'] += 1
+                    continue
+                tentative = True        # the state ending a sweep may still be on its way
             self._open = _OpenScan(boundary, source)
-            if self.accumulator is not None:
+            self._open.tentative = tentative
+            if self.accumulator is not None and not tentative:
                 self._open.partial = self.accumulator(boundary)
         self._add_to_open(events[start:], token)
         return [s for s in scans if s is not None]
@@ -370,6 +392,9 @@ class ScanAssembler:
         return []
 
     def _finish(self, scan):
+        if scan.tentative and self.timeline.mode_at(scan.origin_us) != PROJECTOR_SCAN:
+            self.counters['not_scan'] += 1
+            return None
         if not scan.count:
             self.counters['empty_scans'] += 1
         self.counters['scans'] += 1
