@@ -369,12 +369,23 @@ class DepthNode(Node):
             self.get_logger().warning('sensor time went backwards (bag loop or replay '
                                       'restart): scan state reset')
         for scan in scans:
-            if after_loss or any(getattr(t, 'after_loss', False) for t in scan.tokens):
-                scan.incomplete = True
-            self._enqueue(scan)
+            self._enqueue_scan(scan, after_loss)
+
+    def _enqueue_scan(self, scan, after_loss=False):
+        if after_loss or any(getattr(t, 'after_loss', False) for t in scan.tokens):
+            scan.incomplete = True
+        self._enqueue(scan)
+
+    def _release_pending(self):
+        """Queue the scans a newly arrived rig state settled as SCAN (worker thread)."""
+        with self._stream_lock:
+            scans = self.stream.release_pending()
+        for scan in scans:
+            self._enqueue_scan(scan)
 
     _last_seq = None
     _loss_pending = False
+    _release_wanted = False
 
     def _reset(self, why):
         """Drop the scan state (worker thread; the callback reset the decoder already)."""
@@ -387,6 +398,11 @@ class DepthNode(Node):
         with self._stream_lock:
             self.stream.timeline.add(int(msg.effective_time_us), int(msg.projector_mode),
                                      float(msg.power))
+            waiting = self.stream.assembler.pending
+        if waiting:     # closed scans waited for this state: the worker decides them now
+            with self._queue_ready:
+                self._release_wanted = True
+                self._queue_ready.notify()
 
     def _on_camera_info(self, msg):
         if (msg.width, msg.height) != (self.width, self.height):
@@ -422,17 +438,24 @@ class DepthNode(Node):
     def _work(self):
         while not self._stop.is_set():
             with self._queue_ready:
-                while not self._intake and not self._queue and not self._stop.is_set():
+                while not self._intake and not self._queue and not self._release_wanted \
+                        and not self._stop.is_set():
                     self._queue_ready.wait(0.1)
                 if self._stop.is_set():
                     return
+                release, self._release_wanted = self._release_wanted, False
                 packet = None
-                if self._intake and not self._queue:
+                if not release and self._intake and not self._queue:
                     packet = self._intake.popleft()
                     self._intake_events -= packet[0].size
             try:
+                if release:
+                    self._release_pending()
+                    continue
                 if packet is not None:
                     self._ingest(*packet)
+                    continue
+                if not self._queue:
                     continue
                 scan = self._queue.popleft()
                 if self.node_config.skip_when_behind and scan.event_count and \

@@ -207,3 +207,29 @@ def test_a_node_joining_a_running_stream_waits_for_its_first_trigger(ros, plane_
     assert c['scans'] == 1 and c['incomplete_scans'] == 0 and c['lost_packets'] == 0, dict(c)
     z = conv.image_to_numpy(images[0])
     assert abs(float(np.nanmedian(z)) - 0.7) < 0.005
+
+
+def test_a_scan_state_that_arrives_after_the_scan_still_gets_it_published(ros, plane_frames):
+    # the rig_state ending a sweep (reliable) can be overtaken by the scan's packets (best
+    # effort): the closed scan waits for it instead of being dropped as a flash
+    from evspec_driver.core.packets import EventPacketizer
+    from evspec_msgs.msg import RigState
+    frames, _ = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    payloads = [c.payload for f in frames for c in packetizer.feed(f.events, f.triggers)]
+    payloads += [c.payload for c in packetizer.flush()]
+    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
+        Parameter('skip_when_behind', value=False)]))
+
+    def state(t_us, mode):
+        depth._on_rig_state(RigState(effective_time_us=t_us, projector_mode=mode, power=1.0))
+
+    state(0, 2)                              # the sweep's last flash (FLASH = 2)
+    for seq, payload in enumerate(payloads):
+        depth._on_events(_packet(payload, seq=seq))
+    assembler = depth.stream.assembler
+    assert ros.spin_until(lambda: assembler.pending >= 1, 20.0), dict(depth.counters)
+    assert depth.counters['scans'] == 0
+    state(int(frames[0].triggers['t'][0]), 1)    # SCAN from the first trigger on, at last
+    assert ros.spin_until(lambda: depth.counters['scans'] >= 1, 20.0), dict(depth.counters)
+    assert assembler.counters['not_scan'] == 0

@@ -136,6 +136,35 @@ def test_a_state_that_arrives_after_its_trigger_is_honoured_at_the_close():
             assert scans == [] and asm.counters['not_scan'] == 3 and opened == []
 
 
+def test_scans_wait_for_a_state_that_arrives_after_their_close():
+    events, triggers = synthetic_frames(3)
+    timeline = RigTimeline()
+    timeline.add(0, PROJECTOR_FLASH)
+    asm = ScanAssembler(timeline=timeline)
+    scans = []
+    for lo in range(0, int(events['t'][-1]) + 1, 1000):
+        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
+        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
+        scans += asm.push(e, tr)[0]
+    assert scans == [] and asm.pending == 3 and asm.counters['not_scan'] == 0
+    timeline.add(1000, PROJECTOR_SCAN)          # the lost sample, repaired at last
+    released = asm.release_pending()
+    assert [s.origin_us for s in released] == [1000, 1000 + PERIOD, 1000 + 2 * PERIOD]
+    assert [s.index for s in released] == [0, 1, 2] and asm.pending == 0
+    assert all(s.event_count > 2900 for s in released)
+    # a state that never comes: the scan is given up after STATE_GRACE_US of sensor time
+    timeline = RigTimeline()
+    timeline.add(0, PROJECTOR_FLASH)
+    asm = ScanAssembler(timeline=timeline)
+    feed_scans = [asm.push(events[events['t'] < 1000 + PERIOD + 100], triggers[:2])[0]]
+    assert asm.pending == 1             # the scan at 1000 (the one at 1000 + PERIOD open)
+    asm.STATE_GRACE_US = 20_000         # (1 s by default)
+    late = np.zeros(1, EVENT_DTYPE)
+    late['t'] = 1000 + 20_000 + 1
+    feed_scans.append(asm.push(late)[0])
+    assert asm.pending == 0 and asm.counters['not_scan'] == 1 and feed_scans == [[], []]
+
+
 def test_a_flash_with_its_own_state_is_dropped_at_its_trigger():
     events, triggers = synthetic_frames(2)
     timeline = RigTimeline()

@@ -29,7 +29,11 @@ is dropped and counted. States and events travel on different topics, so the sta
 ends a sweep can arrive after the trigger of the first scan it covers: a trigger whose
 non-SCAN state is only *inherited* (it began more than ``missing_margin_us`` earlier and
 no later state is known yet) opens a tentative scan — no per-packet work — decided
-against the timeline again at its close. Time going backwards by more than
+against the timeline again at its close; still undecided then (a reliable sample lost on
+the way waits for the writer's next heartbeat), the scan waits, at most ``PENDING_MAX`` of
+them, until a state settles it (:meth:`ScanAssembler.release_pending`, called on every
+push and by the node on every state it receives) or until ``STATE_GRACE_US`` of sensor
+time has passed (then it counts as not a scan). Time going backwards by more than
 ``backwards_tolerance_us`` (a bag loop, a replay restart) resets the assembler;
 :attr:`ScanAssembler.resets` counts it. Pure numpy, no ROS.
 """
@@ -180,6 +184,9 @@ class ScanAssembler:
     """Cut a decoded event stream into scans (see the module docstring)."""
 
     STARTUP_BURSTS = 2
+    PENDING_MAX = 4
+    STATE_GRACE_US = 1_000_000
+    """Undecided scans kept, and for how long [µs of sensor time] (module docstring)."""
     """Bursts held back before the first trigger when ``use_triggers`` (module docstring)."""
 
     def __init__(self, frame_period_us=16667.0, active_scan_us=13000.0, scan_start_us=0.0,
@@ -220,6 +227,9 @@ class ScanAssembler:
         self._gap_count = 0
         self._trigger_seen = False
         self._bursts_before_trigger = 0
+        if getattr(self, '_pending', None):
+            self.counters['not_scan'] += len(self._pending)
+        self._pending = []        # closed scans whose projector state is still unknown
         self._next_index = getattr(self, '_next_index', 0)
 
     @property
@@ -274,7 +284,33 @@ class ScanAssembler:
         if now is not None:
             self._last_time = now if self._last_time is None else max(self._last_time, now)
             scans += self._close_by_time(self._last_time)
+        if self._pending:
+            scans = self.release_pending() + scans
         return scans, reset
+
+    def release_pending(self):
+        """Hand on the undecided scans the timeline now calls SCAN (oldest first).
+
+        Those it settles as another mode, or that waited ``STATE_GRACE_US`` of sensor time,
+        are dropped and counted in ``not_scan``.
+        """
+        released, kept = [], []
+        for scan in self._pending:
+            if self.timeline.mode_at(scan.origin_us) == PROJECTOR_SCAN:
+                released.append(self._count_scan(scan))
+            elif self.timeline.known_at(scan.origin_us, self.missing_margin_us) or (
+                    self._last_time is not None
+                    and self._last_time - scan.origin_us > self.STATE_GRACE_US):
+                self.counters['not_scan'] += 1
+            else:
+                kept.append(scan)
+        self._pending = kept
+        return released
+
+    @property
+    def pending(self):
+        """Return how many closed scans still wait for their projector state."""
+        return len(self._pending)
 
     def advance(self, now_us):
         """Tell the assembler sensor time reached ``now_us`` without events (closes scans)."""
@@ -296,13 +332,16 @@ class ScanAssembler:
         return True
 
     def flush(self):
-        """Close whatever is open (end of a recording)."""
+        """Close whatever is open (end of a recording); undecided scans count as none."""
         scans = []
         if self._open is not None:
             scans.append(self._finish(self._open))
             self._open = None
         if self._gap is not None:
             scans += self._finish_gap()
+        scans = self.release_pending() + scans
+        self.counters['not_scan'] += len(self._pending)
+        self._pending = []
         return [s for s in scans if s is not None]
 
     # --- trigger / locked mode ---------------------------------------------------------
@@ -392,17 +431,27 @@ class ScanAssembler:
         return []
 
     def _finish(self, scan):
+        # the chunks, joined only if someone reads Scan.events (Scan's docstring)
+        done = Scan(-1, scan.origin_us, scan.source, scan.chunks, scan.t_last, scan.tokens,
+                    scan.partial)
         if scan.tentative and self.timeline.mode_at(scan.origin_us) != PROJECTOR_SCAN:
-            self.counters['not_scan'] += 1
+            if self.timeline.known_at(scan.origin_us, self.missing_margin_us):
+                self.counters['not_scan'] += 1
+            else:                       # its state may still be on its way: wait for it
+                self._pending.append(done)
+                if len(self._pending) > self.PENDING_MAX:
+                    self._pending.pop(0)
+                    self.counters['not_scan'] += 1
             return None
-        if not scan.count:
+        return self._count_scan(done)
+
+    def _count_scan(self, scan):
+        if not scan.event_count:
             self.counters['empty_scans'] += 1
         self.counters['scans'] += 1
-        index = self._next_index
+        scan.index = self._next_index
         self._next_index += 1
-        # the chunks, joined only if someone reads Scan.events (Scan's docstring)
-        return Scan(index, scan.origin_us, scan.source, scan.chunks, scan.t_last, scan.tokens,
-                    scan.partial)
+        return scan
 
     # --- gap mode --------------------------------------------------------------------
 

@@ -129,6 +129,10 @@ class DepthStream:
             triggers = np.zeros(0, TRIGGER_DTYPE)
         return self.assembler.push(events, triggers, token)
 
+    def release_pending(self):
+        """Completed scans a newly arrived rig state settled as SCAN (see ``ScanAssembler``)."""
+        return self.assembler.release_pending()
+
     def depth(self, scan, power=None):
         """Depth of one completed :class:`~.scans.Scan` (None for an empty scan).
 

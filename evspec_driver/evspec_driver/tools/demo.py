@@ -129,8 +129,14 @@ def _stop(processes):
         try:
             codes[name] = process.wait(timeout=20)
         except subprocess.TimeoutExpired:
-            process.kill()
-            codes[name] = process.wait()
+            # a node that ignores Ctrl-C: SIGABRT first, so that its faulthandler (run_node)
+            # writes every thread's stack to its log — then kill it
+            process.send_signal(signal.SIGABRT)
+            try:
+                codes[name] = process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                codes[name] = process.wait()
     return codes
 
 
