@@ -316,3 +316,28 @@ def test_warm_up_compiles_every_kernel_a_scan_and_its_messages_use():
     stats = out['stats']
     assert stats['envelope_moved'] and stats['layer_blocks'] and stats['floor_moved']
     assert out['grown'] == []
+
+
+def test_one_event_scans_and_packets_compile_nothing_after_the_warm_up():
+    # a 1-record field view is contiguous (numba layout C): without the padding a one-event
+    # scan compiled a second time_map_first in the depth worker at run time
+    from evspec_depth.core.backend import numba_kernels
+    estimator = DepthEstimator('portable', DepthConfig(backend='numba'))
+    estimator.warm_up()
+    k = numba_kernels()
+    kernels = (k.time_map_first, k.time_map_first_add_votes)
+    before = [len(f.signatures) for f in kernels]
+    one = np.zeros(1, EVENT_DTYPE)
+    one['t'], one['x'], one['y'], one['p'] = 2000, 5, 7, 1
+    result = estimator.depth_from_events(one, 0)
+    assert result.stats['events_used'] == 1 and result.stats['pixels_with_events'] == 1
+    partial = estimator.open_time_map(0)
+    partial.add(one)
+    assert partial.used == 1 and partial.pixels == 1
+    assert [len(f.signatures) for f in kernels] == before
+    # the other statistics' kernel: one version for 0, 1 and many events
+    robust = DepthEstimator('portable', DepthConfig(backend='numba', time_statistic='mean'))
+    assert robust.time_map(np.repeat(one, 5), 0).used == 5
+    versions = len(k.time_map.signatures)
+    assert robust.time_map(one, 0).used == 1 and robust.time_map(one[:0], 0).used == 0
+    assert len(k.time_map.signatures) == versions

@@ -6,6 +6,7 @@ This is ROS code: it lives outside ``core`` on purpose.
 import faulthandler
 import signal
 import sys
+import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -104,10 +105,20 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _still_ok():
-    """Tell whether rclpy's context is still up (False when a SIGINT lands while asking)."""
+def _still_ok(settle_s=1.0):
+    """Tell whether rclpy's context is still up (False when a SIGINT lands while asking).
+
+    rclpy's SIGINT handler shuts the contexts down from its own thread, after the
+    KeyboardInterrupt has already surfaced here: the context gets ``settle_s`` to go down
+    (a mid-take interrupt under load read "still ok" otherwise: exit 1 instead of 0).
+    """
+    deadline = time.monotonic() + settle_s
     try:
-        return rclpy.ok()
+        while rclpy.ok():
+            if time.monotonic() >= deadline:
+                return True
+            time.sleep(0.02)
+        return False
     except KeyboardInterrupt:
         return False
 

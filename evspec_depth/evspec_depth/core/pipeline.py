@@ -27,7 +27,7 @@ from . import latency_field as lf
 from . import lines as ln
 from . import surface_envelope as se
 from .backend import numba_kernels, resolve_backend
-from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map
+from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map, kernel_events
 
 
 _NO_GATE = np.zeros((0, 0), np.uint8)
@@ -196,6 +196,8 @@ class PartialTimeMap:
         t0 = time.perf_counter()
         g = self._geometry
         hist, tsum, tcount = self._votes
+        now_us = float(events['t'][-1] - self.origin_us)
+        events = kernel_events(events)
         used, oob, outside, pixels = numba_kernels().time_map_first_add_votes(
             events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
             self.window_us, self._width, self._height, self._flat, g.phase_even_us,
@@ -205,7 +207,6 @@ class PartialTimeMap:
         self.out_of_bounds += int(oob)
         self.outside_window += int(outside)
         self.pixels += int(pixels)
-        now_us = float(events['t'][-1] - self.origin_us)
         done = int(np.searchsorted(self._row_complete_us, now_us, side='right'))
         self._vote_rows(done)
         self.ms += 1e3 * (time.perf_counter() - t0)
@@ -378,6 +379,7 @@ class DepthEstimator:
             if events.dtype.names is None or name not in events.dtype.names:
                 raise TimeMapError('events must be a structured array with fields t, x, y, p')
         out = np.empty(g.height * g.width, np.float32)
+        events = kernel_events(events)
         used, oob, outside, pixels = numba_kernels().time_map_first(
             events['t'], events['x'], events['y'], events['p'], np.int64(origin_us),
             self.scan_window_us, int(g.width), int(g.height), out)

@@ -54,6 +54,19 @@ def statistic_code(name):
     return _STAT_CODES[name]
 
 
+def kernel_events(events):
+    """Return ``events`` with at least two records, for the numba kernels.
+
+    A 0- or 1-record field view is contiguous (numba layout ``C``) while every other is
+    strided (``A``): a one-event scan or packet would compile a second version of a kernel
+    in the middle of a run (0.5 s here, in the depth worker). The padding is OFF events,
+    which every time-map kernel skips before counting anything.
+    """
+    if events.size >= 2:
+        return events
+    return np.concatenate([events, np.zeros(2 - events.size, events.dtype)])   # p = 0
+
+
 def build_time_map(events, origin_us, window_us, width, height, statistic='first',
                    cluster_us=4.0, backend=None):
     """Build the :class:`TimeMap` of ``events`` (``EVENT_DTYPE``) for one scan.
@@ -70,6 +83,7 @@ def build_time_map(events, origin_us, window_us, width, height, statistic='first
     out_count = np.empty(n, np.uint16)
     if resolve_backend(backend) == 'numba':
         k = numba_kernels()
+        events = kernel_events(events)
         # strided field views: the kernel reads the records in place (no copies)
         used, oob, outside = k.time_map(
             events['t'], events['x'], events['y'], events['p'],
