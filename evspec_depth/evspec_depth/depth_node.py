@@ -372,7 +372,7 @@ class DepthNode(Node):
             self._enqueue_scan(scan, after_loss)
 
     def _enqueue_scan(self, scan, after_loss=False):
-        if after_loss or any(getattr(t, 'after_loss', False) for t in scan.tokens):
+        if after_loss or any(t.after_loss for t in scan.tokens):
             scan.incomplete = True
         self._enqueue(scan)
 

@@ -184,10 +184,10 @@ class ScanAssembler:
     """Cut a decoded event stream into scans (see the module docstring)."""
 
     STARTUP_BURSTS = 2
+    """Bursts held back before the first trigger when ``use_triggers`` (module docstring)."""
     PENDING_MAX = 4
     STATE_GRACE_US = 1_000_000
     """Undecided scans kept, and for how long [µs of sensor time] (module docstring)."""
-    """Bursts held back before the first trigger when ``use_triggers`` (module docstring)."""
 
     def __init__(self, frame_period_us=16667.0, active_scan_us=13000.0, scan_start_us=0.0,
                  tail_us=1000.0, use_triggers=True, trigger_channel=None,
@@ -316,7 +316,8 @@ class ScanAssembler:
         """Tell the assembler sensor time reached ``now_us`` without events (closes scans)."""
         if self._last_time is None or now_us > self._last_time:
             self._last_time = int(now_us)
-        return self._close_by_time(self._last_time)
+        scans = self._close_by_time(self._last_time)
+        return self.release_pending() + scans if self._pending else scans
 
     def drop_partial(self):
         """Discard what the accumulator built for the open scan (it completes without one).
@@ -435,13 +436,12 @@ class ScanAssembler:
         done = Scan(-1, scan.origin_us, scan.source, scan.chunks, scan.t_last, scan.tokens,
                     scan.partial)
         if scan.tentative and self.timeline.mode_at(scan.origin_us) != PROJECTOR_SCAN:
-            if self.timeline.known_at(scan.origin_us, self.missing_margin_us):
+            # decided by release_pending (every push, advance, flush): dropped if its state
+            # is settled, else it waits for the state that may still be on its way
+            self._pending.append(done)
+            if len(self._pending) > self.PENDING_MAX:
+                self._pending.pop(0)
                 self.counters['not_scan'] += 1
-            else:                       # its state may still be on its way: wait for it
-                self._pending.append(done)
-                if len(self._pending) > self.PENDING_MAX:
-                    self._pending.pop(0)
-                    self.counters['not_scan'] += 1
             return None
         return self._count_scan(done)
 

@@ -187,11 +187,10 @@ def run(args):
     """Run every configuration; returns the JSON payload (and writes the tables)."""
     from evspec_depth.core.pipeline import DepthEstimator
     from evspec_driver.core.calibration import load_calibration
-    if args.quick:
-        args.scenes, args.distances, args.ambient = ['plane', 'wire_globe'], [0.5], ['low']
     if args.seed is not None:
         args.seeds = [args.seed]
     if args.quick:
+        args.scenes, args.distances, args.ambient = ['plane', 'wire_globe'], [0.5], ['low']
         args.seeds = [0]
     calib = load_calibration(args.calib)
     estimator = DepthEstimator(calib, depth_config(args))
