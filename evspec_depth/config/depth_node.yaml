@@ -14,6 +14,7 @@ evspec_depth:
     surface_support_lines: 1.0
     per_pixel_latency: true
     layer_split: true
+    layer_surfaces: true
     envelope: true
     envelope_radius_px: 3
     latency_block_px: 16

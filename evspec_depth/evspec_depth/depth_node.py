@@ -51,7 +51,8 @@ except ImportError:  # pragma: no cover - depends on the installation
 
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
-                   'layer_split', 'envelope', 'envelope_radius_px', 'latency_block_px',
+                   'layer_split', 'layer_surfaces', 'envelope', 'envelope_radius_px',
+                   'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
@@ -187,6 +188,9 @@ class DepthNode(Node):
                                               'correct each pixel latency for its distance'),
             'layer_split': declare_bool(self, 'layer_split', d.layer_split,
                                         'second latency per block for a second depth layer'),
+            'layer_surfaces': declare_bool(self, 'layer_surfaces', d.layer_surfaces,
+                                           'decide the second layer\'s latency per connected '
+                                           'surface (row-parity roughness)'),
             'envelope': declare_bool(self, 'envelope', d.envelope,
                                      'pull pixels decoded lines too late (grazing flanks of '
                                      'dark surfaces) onto their surface\'s lower envelope'),

@@ -351,6 +351,96 @@ def layer_hough(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_u
                 votes[b] += 1
 
 
+@_jit
+def layer_surfaces(valid, bins, tolerance, labels):
+    """``latency_field.layer_surfaces`` (labels (nby, nbx) int32 overwritten); the count."""
+    nby, nbx = valid.shape
+    stack = np.empty(nby * nbx, np.int64)
+    labels[:, :] = -1
+    count = 0
+    for start in range(nby * nbx):
+        y0 = start // nbx
+        x0 = start - y0 * nbx
+        if not valid[y0, x0] or labels[y0, x0] >= 0:
+            continue
+        labels[y0, x0] = count
+        top = 0
+        stack[top] = start
+        top += 1
+        while top > 0:
+            top -= 1
+            y = stack[top] // nbx
+            x = stack[top] - y * nbx
+            for yy in range(max(y - 1, 0), min(y + 2, nby)):
+                for xx in range(max(x - 1, 0), min(x + 2, nbx)):
+                    if (valid[yy, xx] and labels[yy, xx] < 0
+                            and abs(bins[yy, xx] - bins[y, x]) <= tolerance):
+                        labels[yy, xx] = count
+                        stack[top] = yy * nbx + xx
+                        top += 1
+        count += 1
+    return count
+
+
+@_jit
+def _implied_latency(tv, pe, po, scan_start_us, line_period_us, period, h):
+    """Return the pixel's Hough vote nearest ``h`` (modulo ``period``) minus ``h`` [µs]."""
+    x = tv - scan_start_us - pe - h + line_period_us
+    de = x - period * np.floor(x / period) - line_period_us
+    x = tv - scan_start_us - po - line_period_us - h + line_period_us
+    do = x - period * np.floor(x / period) - line_period_us
+    return de if abs(de) <= abs(do) else do
+
+
+@_jit
+def parity_roughness(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_us,
+                     block, nbx, layer_bin, hypothesis, inv_bin, rough, rough_alias, pairs):
+    """``latency_field.parity_roughness`` (outputs overwritten).
+
+    Per layer block the row-to-row jumps of the implied latency under ``hypothesis[b]``
+    and ``hypothesis[b] + T``.
+    """
+    height, width = tmap.shape
+    period = 2.0 * line_period_us
+    rough[:] = 0.0
+    rough_alias[:] = 0.0
+    pairs[:] = 0
+    for b in range(layer_bin.size):
+        target = layer_bin[b]
+        h = hypothesis[b]
+        if target < 0 or h != h:
+            continue
+        v0 = (b // nbx) * block
+        u0 = (b % nbx) * block
+        v1 = min(v0 + block, height)
+        for u in range(u0, min(u0 + block, width)):
+            have = False
+            d0 = 0.0
+            d1 = 0.0
+            for v in range(v0, v1):
+                z = depth[v, u]
+                tv = tmap[v, u]
+                ok = z > 0.0 and tv == tv
+                if ok:
+                    zb = int((1.0 / np.float64(z)) / inv_bin)
+                    ok = abs(zb - target) <= 1
+                if not ok:
+                    have = False
+                    continue
+                t = np.float64(tv)
+                e0 = _implied_latency(t, phase_even[v, u], phase_odd[v, u], scan_start_us,
+                                      line_period_us, period, h)
+                e1 = _implied_latency(t, phase_even[v, u], phase_odd[v, u], scan_start_us,
+                                      line_period_us, period, h + line_period_us)
+                if have:
+                    rough[b] += min(abs(e0 - d0), line_period_us)
+                    rough_alias[b] += min(abs(e1 - d1), line_period_us)
+                    pairs[b] += 1
+                have = True
+                d0 = e0
+                d1 = e1
+
+
 FLOOR_SCREEN_MARGIN_US = 0.01
 """Slack [µs] of :func:`enforce_latency_floor`'s float32 screen (its rounding is ≲ 0.002
 µs at scan times < 2^15 µs): every pixel the exact float64 test could move is screened in."""

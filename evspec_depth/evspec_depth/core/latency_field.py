@@ -540,12 +540,13 @@ class LayerField:
 
 
 def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
-                   nearer=True, backend=None):
+                   nearer=True, backend=None, surfaces=True):
     """Latency of each block's second depth layer (:class:`LayerField`).
 
     ``depth`` (H, W) float32 [m]: the first decode's depth (±1 line). Pixels whose
     inverse-depth bin lies within ±1 of the block's second layer vote in a second Hough;
-    that layer's latency is resolved with the floor rule (and its layer neighbours).
+    that layer's latency is resolved with the floor rule (and its layer neighbours), then,
+    with ``surfaces``, per connected layer surface (:func:`resolve_layer_surfaces`).
     """
     nby, nbx = model.shape
     bin_votes = max(2, min_votes // (LAYER_STEP * LAYER_STEP))
@@ -570,6 +571,9 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
     latency, _ = resolve_blocks(hist, votes, None, model, prior, period,
                                 min_votes=min_votes, alias_ratio=0.7, neighbour_radius=2,
                                 backend=backend, distance2_m2=d2)
+    if surfaces:
+        latency = resolve_layer_surfaces(latency, layer_bin.reshape(nby, nbx), hist, d2,
+                                         tmap, depth, geometry, prior, block, backend)
     latency = np.where((layer_bin.reshape(nby, nbx) >= 0), latency, np.nan).ravel()
     inv = np.full(nblocks, np.nan)
     if prior.has_law:
@@ -607,3 +611,160 @@ def layer_hough(tmap, depth, geometry, block, nbx, layer_bin, backend=None):
         hist += np.bincount(b * nbins + i, minlength=hist.size).reshape(hist.shape)
     votes[:] = np.bincount(b, minlength=nblocks)
     return hist, votes
+
+
+SURFACE_BIN_TOLERANCE = 3
+"""Inverse-depth bins (0.05 1/m each) two adjacent layer blocks may differ by and still be
+one surface (:func:`layer_surfaces`)."""
+SURFACE_MIN_BLOCKS = 3
+"""Layer blocks a surface needs before :func:`resolve_layer_surfaces` decides it as a whole."""
+
+
+def layer_surfaces(valid, bins, tolerance=SURFACE_BIN_TOLERANCE, backend=None):
+    """Label the connected surfaces of the layer blocks: ``(labels, count)``.
+
+    ``valid`` (nby, nbx) bool, ``bins`` (nby, nbx) int inverse-depth bins; two valid
+    8-neighbours are linked when their bins differ by at most ``tolerance``. ``labels``
+    (nby, nbx) int32, -1 where not valid; surfaces numbered in row-major order of their
+    first block.
+    """
+    nby, nbx = valid.shape
+    labels = np.full((nby, nbx), -1, np.int32)
+    if resolve_backend(backend) == 'numba':
+        count = numba_kernels().layer_surfaces(np.ascontiguousarray(valid),
+                                               np.ascontiguousarray(bins, np.int32),
+                                               int(tolerance), labels)
+        return labels, int(count)
+    count = 0
+    for by, bx in zip(*np.nonzero(valid)):
+        if labels[by, bx] >= 0:
+            continue
+        labels[by, bx] = count
+        stack = [(by, bx)]
+        while stack:
+            y, x = stack.pop()
+            for yy in range(max(y - 1, 0), min(y + 2, nby)):
+                for xx in range(max(x - 1, 0), min(x + 2, nbx)):
+                    if (valid[yy, xx] and labels[yy, xx] < 0
+                            and abs(int(bins[yy, xx]) - int(bins[y, x])) <= tolerance):
+                        labels[yy, xx] = count
+                        stack.append((yy, xx))
+        count += 1
+    return labels, count
+
+
+def parity_roughness(tmap, depth, geometry, block, layer_bin, hypothesis_us, backend=None):
+    """Per block: how much the layer pixels' implied latency jumps between rows.
+
+    For a trial latency ``h`` of its block, a pixel's implied latency is its Hough vote
+    nearest ``h`` (modulo ``2T``) minus ``h``. Returns ``(rough, rough_alias, pairs)``
+    (blocks,) float64, float64, int64: the sums over vertically adjacent pixel pairs of the
+    layer (same block, selected as in :func:`layer_hough`) of ``min(|d_i − d_j|, T)`` under
+    ``h`` and under ``h + T``, and the number of pairs. ``hypothesis_us`` (blocks,) float64
+    (NaN = skip the block).
+
+    Why it decides what the histogram cannot: near the centre column (phase ``φ ≈ ½``) the
+    wrong hypothesis ``L + T`` collects as many votes as ``L``, but it explains a pixel on
+    an even line and one on an odd line with latencies ``2(2φ − 1)T`` apart — a
+    row-alternating roughness the true latency does not have (adjacent rows see lines of
+    alternating parity). Over one block the difference is weak (a few µs against the
+    jitter); summed over a whole surface it is decisive.
+    """
+    nblocks = layer_bin.size
+    rough = np.zeros(nblocks)
+    rough_alias = np.zeros(nblocks)
+    pairs = np.zeros(nblocks, np.int64)
+    g = geometry
+    if resolve_backend(backend) == 'numba':
+        numba_kernels().parity_roughness(
+            tmap, depth, g.phase_even_us, g.phase_odd_us, g.scan_start_us,
+            g.line_period_us, block, -(-g.width // block), layer_bin,
+            np.ascontiguousarray(hypothesis_us, np.float64), INVERSE_DEPTH_BIN, rough,
+            rough_alias, pairs)
+        return rough, rough_alias, pairs
+    height, width = tmap.shape
+    nbx = -(-width // block)
+    v, u = np.mgrid[0:height, 0:width]
+    b = (v // block) * nbx + u // block
+    with np.errstate(invalid='ignore', divide='ignore'):
+        zb = np.where(depth > 0, np.floor(1.0 / depth.astype(np.float64) / INVERSE_DEPTH_BIN),
+                      -10)
+    target = layer_bin[b]
+    h = np.asarray(hypothesis_us, np.float64)[b]
+    selected = ((target >= 0) & (depth > 0) & (np.abs(zb - target) <= 1) & np.isfinite(h)
+                & np.isfinite(tmap))
+    period = 2.0 * g.line_period_us
+    t = tmap.astype(np.float64)
+    vote_even = t - g.scan_start_us - g.phase_even_us
+    vote_odd = t - g.scan_start_us - g.phase_odd_us - g.line_period_us
+    pair = selected[:-1] & selected[1:] & ((v[1:] % block) != 0)
+    where = b[1:][pair]
+    half = g.line_period_us
+
+    def wrapped(x):                 # into [-T, T), as the kernel computes it
+        return x - period * np.floor(x / period) - half
+
+    for shift, out in ((0.0, rough), (half, rough_alias)):
+        hh = np.where(selected, h + shift, 0.0)
+        de = wrapped(vote_even - hh + half)
+        do = wrapped(vote_odd - hh + half)
+        d = np.where(np.abs(de) <= np.abs(do), de, do)
+        jump = np.minimum(np.abs(d[1:] - d[:-1]), half)[pair]
+        out[:] = np.bincount(where, weights=jump, minlength=nblocks)
+    pairs[:] = np.bincount(where, minlength=nblocks)
+    return rough, rough_alias, pairs
+
+
+def resolve_layer_surfaces(latency, layer_bin, hist, distance2_m2, tmap, depth, geometry,
+                           prior, block, backend=None):
+    """Decide the layer latency of each connected layer surface as a whole [µs].
+
+    Thin dark objects (a branch at 1 m) lie near the camera's centre column, where every
+    block's ``L`` / ``L + T`` tie is decided by the floor rule alone — for dark bark the
+    wrong one (a line too far: the branch at 1 m read 1.27 cm RMSE). Per surface
+    (:func:`layer_surfaces`, at least :data:`SURFACE_MIN_BLOCKS` blocks): the summed votes
+    give a reference latency; every block takes its candidate (its latency + a multiple of
+    ``T``, at or above its floor) nearest the reference; then :func:`parity_roughness`,
+    summed over the surface, picks between that alignment and the alignment one ``T`` away
+    (the lower value of the two that stays at or above every block's floor).
+    ``latency`` (nby, nbx) float64 (NaN = none), ``layer_bin`` (nby, nbx), ``hist``
+    (blocks, bins), ``distance2_m2`` (nby, nbx). Returns the new latency (nby, nbx).
+    """
+    valid = np.isfinite(latency) & (layer_bin >= 0)
+    if not valid.any():
+        return latency
+    labels, count = layer_surfaces(valid, layer_bin, backend=backend)
+    flat = labels.ravel()
+    inside = flat >= 0
+    size = np.bincount(flat[inside], minlength=count)
+    decided = size >= SURFACE_MIN_BLOCKS
+    if not decided.any():
+        return latency
+    T = geometry.line_period_us
+    period = 2.0 * T
+    lab = flat[inside]
+    order = np.argsort(lab, kind='stable')
+    starts = np.concatenate([[0], np.cumsum(size)[:-1]])
+    pooled = np.add.reduceat(hist.reshape(flat.size, -1)[inside][order], starts, axis=0)
+    c1, _, _ = _peaks(pooled, period, 1.0, backend)
+    d2 = np.bincount(lab, weights=distance2_m2.ravel()[inside], minlength=count) \
+        / np.maximum(size, 1)
+    ref = unwrap_to_floor(np.mod(c1, period), lambda lat: d2, prior, period)
+    floor = (prior.floor_us(distance2_m2) - prior.tolerance_us).ravel()
+    lat = latency.ravel()
+    member = np.zeros(flat.size, bool)
+    member[inside] = decided[lab]
+    comp = np.where(member, flat, 0)
+    # the candidate nearest the surface's reference, at or above the block's floor
+    m = np.maximum(np.ceil((floor - lat) / T), np.round((ref[comp] - lat) / T))
+    aligned = np.where(member, lat + m * T, np.nan)
+    rough, rough_alias, _ = parity_roughness(tmap, depth, geometry, block,
+                                             layer_bin.ravel().astype(np.int32), aligned,
+                                             backend)
+    sums = np.bincount(comp[member], weights=rough[member], minlength=count)
+    sums_alias = np.bincount(comp[member], weights=rough_alias[member], minlength=count)
+    lower_ok = np.bincount(comp[member], weights=(aligned - T < floor)[member],
+                           minlength=count) == 0
+    shift = np.where(sums_alias < sums, np.where(lower_ok, -T, T), 0.0)
+    out = np.where(member, aligned + shift[comp], lat)
+    return out.reshape(latency.shape)

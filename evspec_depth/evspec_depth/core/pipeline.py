@@ -47,7 +47,9 @@ class DepthConfig:
     ``latency_block_px``: block size of the latency field (every ``latency_step``-th row
     and column votes); ``per_pixel_latency``: correct each pixel's latency for its own distance
     through the time-map law; ``layer_split``: a second latency per block for a second
-    depth layer (a thin object in front of a wall); ``envelope``: pull pixels decoded
+    depth layer (a thin object in front of a wall), decided per connected layer surface with
+    ``layer_surfaces`` (:func:`.latency_field.resolve_layer_surfaces`); ``envelope``: pull
+    pixels decoded
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
     surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``;
     ``reflectance_max`` and
@@ -68,6 +70,7 @@ class DepthConfig:
     latency_step: int = 4
     per_pixel_latency: bool = True
     layer_split: bool = True
+    layer_surfaces: bool = True
     envelope: bool = True
     envelope_radius_px: int = 3
     reflectance_max: float = 1.0
@@ -480,7 +483,8 @@ class DepthEstimator:
         layer_blocks = relabelled = 0
         if c.layer_split:
             layer = lf.estimate_layer(tmap, depth0, g, self.block_model, prior,
-                                      c.latency_block_px, backend=self.backend)
+                                      c.latency_block_px, backend=self.backend,
+                                      surfaces=c.layer_surfaces)
             layer_blocks = layer.count
             if layer_blocks:
                 # (a second surface's latency can put its pixels below the floor too)

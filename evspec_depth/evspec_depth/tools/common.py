@@ -50,6 +50,9 @@ def add_depth_options(parser):
     parser.add_argument('--no-layer-split', action='store_true',
                         help='one latency per block (faster; thin objects in front of a '
                              'wall get the wall\'s latency)')
+    parser.add_argument('--no-layer-surfaces', action='store_true',
+                        help='decide each layer block\'s latency alone (the floor rule) '
+                             'instead of per connected layer surface')
     parser.add_argument('--reflectance-max', type=float, default=1.0,
                         help='brightest surface vs a 99 %% panel (latency floor)')
     parser.add_argument('--no-pixel-floor', action='store_true',
@@ -75,6 +78,7 @@ def depth_config(args, **overrides):
                   envelope_radius_px=getattr(args, 'envelope_radius_px',
                                              DepthConfig.envelope_radius_px),
                   layer_split=not getattr(args, 'no_layer_split', False),
+                  layer_surfaces=not getattr(args, 'no_layer_surfaces', False),
                   pixel_floor=not getattr(args, 'no_pixel_floor', False),
                   pixel_floor_tolerance_us=getattr(args, 'pixel_floor_tolerance_us',
                                                    DepthConfig.pixel_floor_tolerance_us),
