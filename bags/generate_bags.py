@@ -316,6 +316,11 @@ class CanopyConfig:
     flashes_per_step: int = 2
     method: int = 0                 # THRESHOLD
     roi: tuple = None
+    # the OFF threshold raised for the whole recording: with the Gen3.1 default (221) a
+    # canopy scan's OFF events ran the sensor's readout at its limit for 1.6 ms at a time
+    # and delayed the ON events (depth RMSE 2.72 cm); 150 halves the OFF events
+    # (evspec_depth README, "Readout saturation")
+    bias_diff_off: int = 150
 
 
 @dataclass(frozen=True)
@@ -357,6 +362,7 @@ def record_canopy(path, config=CanopyConfig()):
     scene = scenes.make_scene('canopy', seed=config.seed, distance_m=distance)
     rig = VirtualRig(scene, calib, seed=config.seed, encode=False, roi=config.roi,
                      projector=pj.ProjectorState('SCAN'))
+    rig.set_biases({'bias_diff_off': config.bias_diff_off})
     goal = validate_goal((), config.sweep_bias, config.start, config.stop, config.steps,
                          config.flashes_per_step, config.method, calib.band_names,
                          rig.biases, DEFAULT_OPERATING_POINTS[('portable', config.sweep_bias)])

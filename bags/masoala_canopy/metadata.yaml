@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 3116677000
+    nanoseconds: 3116583000
   files:
   - duration:
-      nanoseconds: 3116677000
-    message_count: 3085
+      nanoseconds: 3116583000
+    message_count: 3087
     path: masoala_canopy.mcap
     starting_time:
       nanoseconds_since_epoch: 1750000000000000000
-  message_count: 3085
+  message_count: 3087
   relative_file_paths:
   - masoala_canopy.mcap
   ros_distro: rosbags
@@ -19,7 +19,7 @@ rosbag2_bagfile_information:
     nanoseconds_since_epoch: 1750000000000000000
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 2979
+  - message_count: 2981
     topic_metadata:
       name: /events
       offered_qos_profiles:

@@ -35,6 +35,7 @@ from std_msgs.msg import Header
 
 from evspec_depth import conversions as conv
 from evspec_depth.core.pipeline import DepthConfig, DepthConfigError
+from evspec_depth.core.readout import READOUT_LIMIT_MEV_S, ReadoutMonitor
 from evspec_depth.core.stream import DepthStream, PacketDecoder, PacketError
 from evspec_depth.core.time_map import TIME_STATISTICS
 from evspec_driver.conversions import PacketFormatError, packet_words
@@ -79,6 +80,7 @@ class NodeConfig:
     drop_incomplete_scans: bool
     events_history: int
     event_camera_topic: str
+    readout_limit_mev_s: float
     backend: str
 
 
@@ -109,6 +111,9 @@ class DepthNode(Node):
                                   gap_us=self.node_config.gap_us,
                                   nominal_depth_m=self.node_config.nominal_depth_m)
         self.decoder = PacketDecoder(self.width, self.height)
+        self.readout = ReadoutMonitor(self.node_config.readout_limit_mev_s)
+        self.readout.warm_up()
+        self._saturated_seen = 0
         self.geometry = self.stream.estimator.geometry
         # load the kernels now, not on the first scan: compiling one (a cold numba cache,
         # the first run after an install) holds the GIL for seconds while packets arrive
@@ -263,6 +268,11 @@ class DepthNode(Node):
                                            'event_camera_msgs/EventPacket topic (used when '
                                            'that package is importable; empty = off)',
                                            read_only=True),
+            readout_limit_mev_s=declare_float(
+                self, 'readout_limit_mev_s', READOUT_LIMIT_MEV_S, 1.0, 10000.0,
+                "the sensor's readout limit [Mev/s]: a 1 ms run of the stream at it means "
+                "events wait in the sensor's FIFO (diagnostics readout_*, a warning)",
+                read_only=True),
             backend=backend)
         try:
             config = DepthConfig(backend=backend or None, **values).validated()
@@ -338,6 +348,7 @@ class DepthNode(Node):
             self._warn('bad_packet', f'dropped an event packet: {error}')
             return
         after_loss, self._loss_pending = self._loss_pending, False
+        self._watch_readout(events)
         with self._queue_ready:
             while self._intake and (len(self._intake) >= INTAKE_PACKETS
                                     or self._intake_events + events.size > INTAKE_EVENTS):
@@ -351,6 +362,19 @@ class DepthNode(Node):
             self._intake.append((events, triggers, msg.header, received, jumped, after_loss))
             self._intake_events += events.size
             self._queue_ready.notify()
+
+    def _watch_readout(self, events):
+        """Count busy runs of the readout (callback thread); warn when one saturates it."""
+        self.readout.add(events['t'])
+        runs = self.readout.saturated_runs
+        if runs > self._saturated_seen:
+            self._saturated_seen = runs
+            self._warn('readout', f'the sensor readout ran at its limit '
+                       f'({self.node_config.readout_limit_mev_s:g} Mev/s) for '
+                       f'{self.readout.longest_run_us / 1e3:.1f} ms ({runs} such runs so '
+                       "far): events wait in the sensor's FIFO and decode lines too far. "
+                       'Raise the OFF threshold (driver set_bias bias_diff_off, e.g. 150: '
+                       'a canopy scan 5.6 -> 1.0 cm RMSE) or reduce the event rate')
 
     def _ingest(self, events, triggers, header, received, jumped, after_loss):
         """Cut one decoded packet's events into scans (worker thread).
@@ -388,6 +412,7 @@ class DepthNode(Node):
             self._enqueue_scan(scan)
 
     _last_seq = None
+    _saturated_reported = 0
     _loss_pending = False
     _release_wanted = False
 
@@ -545,6 +570,10 @@ class DepthNode(Node):
                     'processing_errors', 'camera_info_mismatch')
         if any(self.counters[k] for k in problems):
             level = DiagnosticStatus.WARN
+        saturated = self.readout.saturated_runs
+        if saturated > self._saturated_reported:
+            level = DiagnosticStatus.WARN      # the readout saturated since the last report
+        self._saturated_reported = saturated
         values = {'scans_per_s': round(rate, 2), 'scans': scans}
         for name, series in (('processing_ms', self.process_ms),
                              ('latency_ms', self.latency_ms)):
@@ -564,6 +593,9 @@ class DepthNode(Node):
         values.update({f'decoder_{k}': v for k, v in self.decoder.counters().items()})
         values['camera_info'] = 'received' if self._camera_info is not None else 'missing'
         values['intake_backlog_packets'] = len(self._intake)
+        values['readout_busy_ms'] = round(self.readout.busy_us / 1e3, 3)
+        values['readout_longest_busy_us'] = self.readout.take_longest()
+        values['readout_saturated_runs'] = saturated
         message = 'running' if scans else 'waiting for scans'
         self._diagnostics_pub.publish(diagnostic_array(self, 'depth', level, message, values))
 

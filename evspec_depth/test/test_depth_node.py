@@ -233,3 +233,42 @@ def test_a_scan_state_that_arrives_after_the_scan_still_gets_it_published(ros, p
     state(int(frames[0].triggers['t'][0]), 1)    # SCAN from the first trigger on, at last
     assert ros.spin_until(lambda: depth.counters['scans'] >= 1, 20.0), dict(depth.counters)
     assert assembler.counters['not_scan'] == 0
+
+
+def test_a_saturated_readout_is_reported_in_the_diagnostics(ros, monkeypatch):
+    """2 ms of the stream at 50 Mev/s: one saturated run, a warning, WARN diagnostics."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    from evspec_driver.core.events import EVENT_DTYPE, TRIGGER_DTYPE
+    from evspec_driver.core.evt3 import Evt3Encoder
+    from evspec_driver.core.packets import EventPacketizer
+    depth = ros.add(DepthNode(context=ros.context))
+    depth._stop.set()                  # the worker is not needed: the callback counts
+    depth._worker.join(5.0)
+    n = 50 * 2000
+    events = np.zeros(n, EVENT_DTYPE)
+    events['t'] = 10_000 + np.arange(n) // 50
+    events['x'] = np.arange(n) % 640
+    events['y'] = (np.arange(n) // 640) % 480
+    events['p'] = 1
+    warnings = []
+    monkeypatch.setattr(depth, '_warn', lambda key, text, **kw: warnings.append((key, text)))
+    published = []
+    monkeypatch.setattr(depth._diagnostics_pub, 'publish', published.append)
+    depth._publish_diagnostics()
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    chunks = list(packetizer.feed(events, np.zeros(0, TRIGGER_DTYPE)))
+    chunks += list(packetizer.flush())
+    tail = np.zeros(1, EVENT_DTYPE)
+    tail['t'] = 20_000
+    payloads = [c.payload for c in chunks] + [Evt3Encoder(640, 480).encode(tail)]
+    for seq, payload in enumerate(payloads):
+        depth._on_events(_packet(payload, seq=seq))
+    assert depth.readout.saturated_runs == 1 and depth.readout.busy_us == 2000
+    assert [key for key, _ in warnings] == ['readout'] and 'bias_diff_off' in warnings[0][1]
+    depth._publish_diagnostics()
+    status = published[-1].status[0]
+    values = {kv.key: kv.value for kv in status.values}
+    assert values['readout_saturated_runs'] == '1' and values['readout_longest_busy_us'] == '2000'
+    assert status.level == DiagnosticStatus.WARN
+    assert published[0].status[0].level == DiagnosticStatus.OK

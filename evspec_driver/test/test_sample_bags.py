@@ -14,6 +14,11 @@ import yaml
 
 from evspec_driver.core.bags import BagReader, deserialize
 from evspec_driver.core.biases import DEFAULT_BIASES
+
+# the canopy is recorded with the OFF threshold raised (bags/generate_bags.py, CanopyConfig:
+# Gen3.1's default backs the readout up in a dense canopy scan), the lab with the defaults
+CANOPY_BIASES = dict(DEFAULT_BIASES, bias_diff_off=150)
+OPERATING_BIASES = {'masoala_canopy': CANOPY_BIASES, 'lab_panels': DEFAULT_BIASES}
 from evspec_driver.core.event_sources import (PROJECTOR_FLASH, PROJECTOR_OFF, PROJECTOR_SCAN,
                                               BagEventSource, BagPacket, RigSnapshot,
                                               snapshot_from_rig_state)
@@ -205,7 +210,7 @@ def test_every_message_deserialises_and_events_decode_cleanly(name):
     assert (rec.infos['/camera_info'].width, rec.infos['/camera_info'].height) == (640, 480)
     times = [s.effective_time_us for s in rec.states]
     assert times == sorted(times) and times[0] == 0
-    assert rec.states[0].biases == DEFAULT_BIASES
+    assert rec.states[0].biases == OPERATING_BIASES[name]
 
 
 def test_canopy_scans_come_with_triggers_and_events():
@@ -240,7 +245,7 @@ def test_canopy_rig_state_describes_the_rgb_sweep():
     per_step = np.histogram(rec.triggers, bins=np.array(edges) - 0.5)[0]
     assert set(per_step.tolist()) == {2}
     final = rec.states[-1]
-    assert final.projector_mode == PROJECTOR_SCAN and final.biases == DEFAULT_BIASES
+    assert final.projector_mode == PROJECTOR_SCAN and final.biases == CANOPY_BIASES
 
 
 def test_lab_rig_state_describes_twenty_windowed_nir_sweeps():

@@ -352,6 +352,58 @@ def layer_hough(tmap, depth, phase_even, phase_odd, scan_start_us, line_period_u
 
 
 @_jit
+def readout_runs(t, threshold, saturated_run, reset_us, state):
+    """``readout.ReadoutMonitor.add`` in one pass over the events (``t`` int64 [µs]).
+
+    ``state`` int64 (7,): last µs (−1: none), its count, the open run, busy µs, longest
+    run, saturated runs, 1 once a first µs was seen; updated in place.
+    """
+    cur, count, run = state[0], state[1], state[2]
+    busy_total, longest, saturated, seen = state[3], state[4], state[5], state[6]
+    for i in range(t.size):
+        ti = t[i]
+        if seen and ti < cur - reset_us:
+            # time went back: close the last µs and its run, start afresh
+            if count >= threshold:
+                busy_total += 1
+                run += 1
+                if run > longest:
+                    longest = run
+            if run >= saturated_run:
+                saturated += 1
+            seen = 0
+            count = 0
+            run = 0
+        if not seen:
+            cur = ti
+            seen = 1
+        if ti <= cur:
+            count += 1
+            continue
+        # the µs ``cur`` is complete
+        if count >= threshold:
+            busy_total += 1
+            run += 1
+            if run > longest:
+                longest = run
+            if ti > cur + 1:          # idle µs follow: the run ends
+                if run >= saturated_run:
+                    saturated += 1
+                run = 0
+        elif run:
+            if run >= saturated_run:
+                saturated += 1
+            run = 0
+        cur = ti
+        count = 1
+    open_run = run + (1 if count >= threshold else 0)
+    if open_run > longest:
+        longest = open_run
+    state[0], state[1], state[2] = cur, count, run
+    state[3], state[4], state[5], state[6] = busy_total, longest, saturated, seen
+
+
+@_jit
 def layer_surfaces(valid, bins, tolerance, labels):
     """``latency_field.layer_surfaces`` (labels (nby, nbx) int32 overwritten); the count."""
     nby, nbx = valid.shape

@@ -8,8 +8,11 @@ depth (``core.stream``) over the recording and writes per scan
 - ``DIR/depth_NNNN.ply``: binary PLY of the valid points [m], camera optical frame.
 
 The last stdout line is JSON ``{"scans", "out", "fill_rate_median", "depth_ms_median",
-"counters"}``, plus ``"vs_ground_truth"`` when the input is a bag with
-``/ground_truth/depth`` (the sample bags): medians over the scans of
+"counters", "readout"}`` (``readout``: ``busy_ms``, ``longest_busy_us``,
+``saturated_runs`` of :class:`~evspec_depth.core.readout.ReadoutMonitor` over the whole
+recording: a run ≥ 1 ms at the sensor's readout limit delays events), plus
+``"vs_ground_truth"`` when the input is a bag with ``/ground_truth/depth`` (the sample
+bags): medians over the scans of
 :func:`~evspec_depth.core.metrics.pixel_depth_errors` on the lit object pixels (labels > 0
 when the bag has labels). Exit 2 on an unreadable input or a calibration that does not fit
 it.
@@ -47,6 +50,7 @@ def run(args):
     """Process the recording; returns the JSON payload."""
     from evspec_depth.core import io
     from evspec_depth.core.metrics import pixel_depth_errors
+    from evspec_depth.core.readout import ReadoutMonitor
     from evspec_depth.core.recordings import is_bag, iter_recording, recording_geometry
     from evspec_depth.tools.common import bag_ground_truth, truth_mask
     from evspec_depth.core.stream import DepthStream
@@ -90,8 +94,10 @@ def run(args):
             written += 1
         return bool(args.max_scans and written >= args.max_scans)
 
+    readout = ReadoutMonitor()
     done = False
     for chunk in iter_recording(args.input, cam.width, cam.height, args.event_topic):
+        readout.add(chunk.events['t'])
         for t_us, mode, power in chunk.states:
             stream.timeline.add(t_us, mode, power)
         if save(stream.process(chunk.events, chunk.triggers)):
@@ -102,7 +108,10 @@ def run(args):
     payload = {'scans': written, 'out': str(out),
                'fill_rate_median': float(np.median(fills)) if fills else None,
                'depth_ms_median': float(np.median(times)) if times else None,
-               'counters': stream.assembler.counters}
+               'counters': stream.assembler.counters,
+               'readout': {'busy_ms': readout.busy_us / 1e3,
+                           'longest_busy_us': readout.longest_run_us,
+                           'saturated_runs': readout.saturated_runs}}
     if scores:
         payload['vs_ground_truth'] = {
             key: (float(np.median(values)) if all(v is not None for v in values) else None)
