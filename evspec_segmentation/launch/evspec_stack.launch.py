@@ -25,6 +25,8 @@ ARGUMENTS = {
     'spectral_mode': ('live', 'spectral_node: live (sweep action) or replay (recorded sweeps)'),
     'reflectance_max': ('1.0', 'depth: brightest surface expected at the scan laser, x the '
                                '99 % panel (0.15 for a canopy under the 638 nm laser)'),
+    'bias_diff_off': ('221', 'driver: OFF threshold bias (Gen3.1 default 221; 150 for a '
+                             'canopy, whose OFF events otherwise saturate the readout)'),
     'sync_tolerance_s': ('0.5', 'segmentation: max stamp difference of a colour/depth pair'),
     'use_sim_time': ('false', 'follow /clock'),
 }
@@ -43,7 +45,8 @@ def generate_launch_description():
              parameters=[common, {'backend': config['backend'],
                                   'input_path': config['input_path'],
                                   'calibration': config['calibration'],
-                                  'scene': config['scene']}]),
+                                  'scene': config['scene'],
+                                  'bias_diff_off': config['bias_diff_off']}]),
         Node(package='evspec_depth', executable='depth_node', namespace=namespace,
              output='screen', parameters=[common, {'calibration': config['calibration'],
                                                    'reflectance_max':

@@ -49,6 +49,7 @@ CANOPY_REFLECTANCE_MAX = 0.15
 """depth_node ``reflectance_max`` in the canopy phase: the brightest canopy surface at the
 scan laser, x the 99 % panel (default 1.0 suits the chart's white patches)."""
 LIVE_CANOPY = {'scene': 'canopy', 'seed': 21, 'distance_m': 0.9}
+CANOPY_BIAS_DIFF_OFF = 150       # OFF threshold raised for canopy scans (bags/masoala_canopy)
 CHART = {'scene': 'color_chart', 'seed': 0, 'distance_m': 0.6}
 RGB_GOAL = {'sweep_bias': 'bias_pr', 'start': 1800, 'stop': 975, 'steps': 30, 'flashes': 2}
 
@@ -374,6 +375,10 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         driver = {'backend': 'sim', 'scene': scene['scene'], 'seed': scene['seed'],
                   'scene_distance_m': scene['distance_m'],
                   'rate': 1.0 if args.rate is None else args.rate}
+        if not chart:
+            # a canopy's OFF events saturate the readout at Gen3.1's default (evspec_depth
+            # README, "Readout saturation"); the sample bag is recorded with the same
+            driver['bias_diff_off'] = CANOPY_BIAS_DIFF_OFF
         truth_depth, truth_labels, lit = _render_truth(calibration, scene['scene'],
                                                        scene['seed'], scene['distance_m'])
         summary['scene'] = scene
