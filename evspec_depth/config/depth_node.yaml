@@ -33,4 +33,5 @@ evspec_depth:
     drop_incomplete_scans: false    # true: never publish a scan that lost packets
     events_history: 100             # packets kept while busy; 500+ on bag replay
     event_camera_topic: event_camera/events
+    readout_limit_mev_s: 50.0       # the sensor's readout: 1 ms at it = saturated (diagnostics)
     backend: ''
