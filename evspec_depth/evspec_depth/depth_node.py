@@ -113,7 +113,6 @@ class DepthNode(Node):
         self.decoder = PacketDecoder(self.width, self.height)
         self.readout = ReadoutMonitor(self.node_config.readout_limit_mev_s)
         self.readout.warm_up()
-        self._saturated_seen = 0
         self.geometry = self.stream.estimator.geometry
         # load the kernels now, not on the first scan: compiling one (a cold numba cache,
         # the first run after an install) holds the GIL for seconds while packets arrive
@@ -412,7 +411,8 @@ class DepthNode(Node):
             self._enqueue_scan(scan)
 
     _last_seq = None
-    _saturated_reported = 0
+    _saturated_seen = 0       # saturated readout runs already warned about
+    _saturated_reported = 0   # ... already reported in the diagnostics
     _loss_pending = False
     _release_wanted = False
 

@@ -78,7 +78,7 @@ def test_a_jump_back_starts_afresh_and_a_reordered_packet_counts_into_its_last_u
     assert monitor.busy_us == 1
 
 
-def test_a_sparse_packet_spanning_seconds_is_counted_without_dense_bins():
+def test_a_sparse_packet_spanning_seconds_counts_the_same_runs():
     monitor = ReadoutMonitor(10, saturated_run_us=3, backend='numpy')
     t = np.concatenate([np.repeat([0, 1, 2], 10), np.repeat([4_000_000, 4_000_001], 10),
                         [9_000_000]])

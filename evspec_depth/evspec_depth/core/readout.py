@@ -26,8 +26,6 @@ BUSY_FRACTION = 0.95
 """A µs is busy when it carries at least this fraction of the limit."""
 SATURATED_RUN_US = 1000.0
 """A busy run at least this long [µs] counts as a saturated readout."""
-DENSE_SPAN_US = 1 << 20
-"""Packets spanning up to this many µs are counted per µs with one ``bincount``."""
 
 
 class ReadoutMonitor:
@@ -70,27 +68,18 @@ class ReadoutMonitor:
             self._finish(np.array([self._run]))
             self._bin, self._count, self._run = None, 0, 0
         start = int(t[0]) if self._bin is None else self._bin
-        offsets = np.maximum(t - start, 0)
-        span = int(offsets.max()) + 1
-        if span <= DENSE_SPAN_US:
-            counts = np.bincount(offsets, minlength=span)
-            counts[0] += self._count
-            last = span - 1
-            busy = np.flatnonzero(counts[:last] >= self.threshold)
-            last_count = int(counts[last])
-        else:                      # a packet spanning seconds (sparse stream): no dense bins
-            bins, counts = np.unique(offsets, return_counts=True)
-            if bins[0] == 0:
-                counts[0] += self._count
-            elif self._count >= self.threshold:     # the carried µs, busy on its own
-                bins = np.concatenate(([0], bins))
-                counts = np.concatenate(([self._count], counts))
-            last = int(bins[-1])
-            busy = bins[:-1][counts[:-1] >= self.threshold]
-            last_count = int(counts[-1])
+        offsets = np.sort(np.maximum(t - start, 0), kind='stable')
+        # idle stretches shortened to one idle µs: the same runs, bins however long the
+        # packet spans (a sparse stream's packet can span seconds)
+        steps = np.minimum(np.diff(offsets, prepend=0), 2)
+        counts = np.bincount(np.cumsum(steps))
+        counts[0] += self._count
+        last = counts.size - 1
+        busy = np.flatnonzero(counts[:last] >= self.threshold)
+        last_count = int(counts[last])
         # every µs before the last is complete; the last may go on in the next packet
         self._close(busy, last)
-        self._bin = start + last
+        self._bin = start + int(offsets[-1])
         self._count = last_count
         self.longest_run_us = max(self.longest_run_us,
                                   self._run + int(self._count >= self.threshold))
