@@ -320,7 +320,7 @@ class CanopyConfig:
     # canopy scan's OFF events ran the sensor's readout at its limit for 1.6 ms at a time
     # and delayed the ON events (depth RMSE 2.72 cm); 150 halves the OFF events
     # (evspec_depth README, "Readout saturation")
-    bias_diff_off: int = 150
+    bias_diff_off: int = 150        # evspec_driver.core.biases.DENSE_SCENE_BIAS_DIFF_OFF
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from evspec_driver.core.bags import BagReader, deserialize
-from evspec_driver.core.biases import DEFAULT_BIASES
+from evspec_driver.core.biases import DEFAULT_BIASES, DENSE_SCENE_BIAS_DIFF_OFF
 from evspec_driver.core.event_sources import (PROJECTOR_FLASH, PROJECTOR_OFF, PROJECTOR_SCAN,
                                               BagEventSource, BagPacket, RigSnapshot,
                                               snapshot_from_rig_state)
@@ -26,7 +26,7 @@ BASE_TIME_NS = 1_750_000_000 * 1_000_000_000
 FRAME_ID = 'evspec_camera_optical_frame'
 # the canopy is recorded with the OFF threshold raised (bags/generate_bags.py, CanopyConfig:
 # Gen3.1's default backs the readout up in a dense canopy scan), the lab with the defaults
-CANOPY_BIASES = dict(DEFAULT_BIASES, bias_diff_off=150)
+CANOPY_BIASES = dict(DEFAULT_BIASES, bias_diff_off=DENSE_SCENE_BIAS_DIFF_OFF)
 OPERATING_BIASES = {'masoala_canopy': CANOPY_BIASES, 'lab_panels': DEFAULT_BIASES}
 LATCHED = ('reliable', 'transient_local')
 EXPECTED_TOPICS = {

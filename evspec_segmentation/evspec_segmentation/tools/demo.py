@@ -49,7 +49,6 @@ CANOPY_REFLECTANCE_MAX = 0.15
 """depth_node ``reflectance_max`` in the canopy phase: the brightest canopy surface at the
 scan laser, x the 99 % panel (default 1.0 suits the chart's white patches)."""
 LIVE_CANOPY = {'scene': 'canopy', 'seed': 21, 'distance_m': 0.9}
-CANOPY_BIAS_DIFF_OFF = 150       # OFF threshold raised for canopy scans (bags/masoala_canopy)
 CHART = {'scene': 'color_chart', 'seed': 0, 'distance_m': 0.6}
 RGB_GOAL = {'sweep_bias': 'bias_pr', 'start': 1800, 'stop': 975, 'steps': 30, 'flashes': 2}
 
@@ -378,7 +377,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         if not chart:
             # a canopy's OFF events saturate the readout at Gen3.1's default (evspec_depth
             # README, "Readout saturation"); the sample bag is recorded with the same
-            driver['bias_diff_off'] = CANOPY_BIAS_DIFF_OFF
+            from evspec_driver.core.biases import DENSE_SCENE_BIAS_DIFF_OFF
+            driver['bias_diff_off'] = DENSE_SCENE_BIAS_DIFF_OFF
         truth_depth, truth_labels, lit = _render_truth(calibration, scene['scene'],
                                                        scene['seed'], scene['distance_m'])
         summary['scene'] = scene
