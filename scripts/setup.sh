@@ -105,4 +105,10 @@ if ((BUILD)); then
   t2=$(date +%s)
   echo "build_s=$((t2 - t1))" >> "$ROOT/.setup-timing"
   log "built in $((t2 - t1)) s; run: source env.sh"
+  # The installed nodes' numba kernels: compiled once here (~1 min cold), not at the first
+  # `ros2 run` (why: scripts/warm_kernels.py); only loaded when nothing changed.
+  (set +u && source "$ROOT/env.sh" && cd "$ROOT" && python -P scripts/warm_kernels.py) \
+    > log/warm-kernels.txt 2>&1 || { tail -20 log/warm-kernels.txt >&2; die "warming the installed kernels failed (log/warm-kernels.txt)"; }
+  t3=$(date +%s)
+  echo "warm_s=$((t3 - t2))" >> "$ROOT/.setup-timing"
 fi

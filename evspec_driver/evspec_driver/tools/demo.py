@@ -8,13 +8,14 @@
    driver_node on the live virtual rig (portable rig, canopy scene), bag_record recording
    ``events``, ``rig_state``, ``camera_info`` and ``projector/camera_info`` into
    ``OUT/demo_bag`` (rosbag2 MCAP), and the depth / spectral / segmentation nodes.
-3. Once every node reports and events flow (the first start after an install compiles the
-   numba kernels), it lets the rig stream for ``--seconds``, stops the nodes, reads the bag
-   back and prints a summary: events/s, packets, packets lost (sequence gaps) and the
-   driver's own drop counter.
+3. Once every node reports and events flow (``make setup`` compiled their numba kernels;
+   a cold cache costs the depth node a minute of compiling at its first start), it lets the
+   rig stream for ``--seconds``, stops the nodes, reads the bag back and prints a summary:
+   events/s, packets, packets lost (sequence gaps) and the driver's own drop counter.
 
 Exits 0 only if every node came up, the bag holds events and nothing was lost. The last
-line of stdout is a JSON summary.
+line of stdout is a JSON summary; each process logs to ``OUT/demo_logs/NAME.log``, and the
+summary's ``failures`` quotes the log tail of every node that failed or never reported.
 """
 
 import argparse
@@ -120,6 +121,10 @@ def _bag_summary(bag):
             'packets_lost_seq_gaps': gaps}
 
 
+def _log_tail(path, chars=500):
+    return path.read_bytes()[-chars:].decode(errors='replace').strip()
+
+
 def _stop(processes):
     for process in processes.values():
         if process.poll() is None:
@@ -164,25 +169,31 @@ def main(argv=None):
     bag = out / 'demo_bag'
     shutil.rmtree(bag, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
-    processes = {
-        'bag_record': subprocess.Popen(
-            [_executable('evspec_driver', 'bag_record'), '--out', str(bag), '--topics',
-             *RECORDED_TOPICS], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE),
-    }
-    time.sleep(1.0)  # the recorder subscribes as soon as publishers appear
+    # each process logs to a file: a pipe nobody reads until the end blocks a chatty node
+    logs = out / 'demo_logs'
+    logs.mkdir(exist_ok=True)
+    commands = {'bag_record': [_executable('evspec_driver', 'bag_record'), '--out', str(bag),
+                               '--topics', *RECORDED_TOPICS]}
     for package, exe in NODES.items():
-        command = [_executable(package, exe)]
+        commands[exe] = [_executable(package, exe)]
         if exe == 'driver_node':
-            command += ['--ros-args', '-p', f'scene:={args.scene}']
-        processes[exe] = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.PIPE)
+            commands[exe] += ['--ros-args', '-p', f'scene:={args.scene}']
+    processes = {}
+    for name, command in commands.items():
+        with open(logs / f'{name}.log', 'wb') as log:
+            processes[name] = subprocess.Popen(command, env=env, stdout=log,
+                                               stderr=subprocess.STDOUT)
+        if name == 'bag_record':
+            time.sleep(1.0)  # the recorder subscribes as soon as publishers appear
     print(f'running the virtual rig live for {args.seconds:g} s (scene {args.scene}) ...',
           flush=True)
     expected = {'evspec_' + package.split('_', 1)[1] for package in NODES}
     reporting, in_graph, driver = _watch_graph(args.domain_id, expected, args.seconds)
     codes = _stop(processes)
-    failures = {name: process.stderr.read().decode(errors='replace').strip()[-500:]
-                for name, process in processes.items() if codes[name] != 0}
+    silent = {exe for package, exe in NODES.items()
+              if 'evspec_' + package.split('_', 1)[1] not in reporting}
+    failures = {name: _log_tail(logs / f'{name}.log') for name in processes
+                if codes[name] != 0 or name in silent}
     summary = {'versions': versions, 'executables': executables,
                'nodes_reporting': reporting, 'nodes_in_graph': in_graph, 'exit_codes': codes,
                'failures': failures, 'bag': str(bag)}
