@@ -330,6 +330,8 @@ class DepthNode(Node):
         if msg.seq and self._last_seq is not None and msg.seq > self._last_seq + 1:
             self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
             self._loss_pending = True
+            # a lost TIME_HIGH would decode the next ≤ 4 ms of events 4 096 µs early
+            self.decoder.resync()
         self._last_seq = int(msg.seq)
         now_ns = self.get_clock().now().nanoseconds
         jumped = self._last_clock_ns is not None and now_ns < self._last_clock_ns - CLOCK_JUMP_NS
@@ -346,7 +348,11 @@ class DepthNode(Node):
             self.counters['bad_packets'] += 1
             self._warn('bad_packet', f'dropped an event packet: {error}')
             return
-        after_loss, self._loss_pending = self._loss_pending, False
+        after_loss = self._loss_pending
+        if events.size or triggers.size:
+            # (after a loss the decoder may drop a whole packet while it resynchronises:
+            # the flag then waits for the first packet whose events reach a scan)
+            self._loss_pending = False
         self._watch_readout(events)
         with self._queue_ready:
             while self._intake and (len(self._intake) >= INTAKE_PACKETS

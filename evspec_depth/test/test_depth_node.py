@@ -184,6 +184,45 @@ def test_a_scan_that_lost_packets_is_flagged_and_optionally_dropped(ros, plane_f
             assert c['scans'] == 2 and c['dropped_scans'] == 0, dict(c)
 
 
+def test_a_lost_time_high_mistimes_nothing_in_the_published_depth(ros, plane_frames):
+    # EVT 3.0 packets carry no time base of their own: without the decoder's resync the
+    # ≤ 4 ms after a lost packet holding a TIME_HIGH decode 4 096 µs early — 227 lines
+    from evspec_driver.core.events import EVENT_DTYPE, TRIGGER_DTYPE
+    from evspec_driver.core.evt3 import Evt3Encoder
+    from evspec_driver.core.packets import EventPacketizer
+    frames, truth = plane_frames
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    payloads = [c.payload for f in frames for c in packetizer.feed(f.events, f.triggers)]
+    payloads += [c.payload for c in packetizer.flush()]
+    trig = np.zeros(1, TRIGGER_DTYPE)
+    trig['t'], trig['p'] = 5000 + 2 * 16667, 1
+    payloads.append(Evt3Encoder(640, 480).encode(np.zeros(0, EVENT_DTYPE), trig))
+    words = [np.frombuffer(p, '<u2') for p in payloads]
+    holds_high = [i for i, w in enumerate(words[:len(words) // 2])
+                  if i > 2 and np.any(w >> 12 == 0x8) and np.any(w >> 12 == 0x4)]
+    withheld = holds_high[len(holds_high) // 2]
+    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
+        Parameter('skip_when_behind', value=False)]))
+    client = ros.add(Node('resync_client', context=ros.context))
+    images = []
+    client.create_subscription(Image, 'depth/image', images.append, SENSOR_QOS)
+    assert ros.spin_until(lambda: depth.count_subscribers('depth/image') > 0, 10.0)
+    for seq, payload in enumerate(payloads):
+        if seq != withheld:
+            depth._on_events(_packet(payload, seq=seq))
+    assert ros.spin_until(lambda: len(images) >= 2, 20.0), dict(depth.counters)
+    c = depth.counters
+    assert c['lost_packets'] == 1 and c['incomplete_scans'] == 1, dict(c)
+    counters = depth.decoder.counters()
+    assert counters['resyncs'] == 1 and counters['dropped_words'] > 0
+    z = conv.image_to_numpy(images[0])        # the scan that lost the packet
+    valid = np.isfinite(z)
+    whole = np.isfinite(conv.image_to_numpy(images[1]))
+    # a band of rows missing (the lost ms and up to 4 ms after), the rest there
+    assert 0.4 < valid.sum() / whole.sum() < 0.97
+    assert np.all(np.abs(z[valid] - 0.7) < 0.02)
+
+
 def test_a_node_joining_a_running_stream_waits_for_its_first_trigger(ros, plane_frames):
     # the packets before the first trigger hold the end of a scan whose origin the node
     # could only guess (from a nominal depth): that burst is held back, counted, and the

@@ -362,7 +362,16 @@ class SpectralNode(Node):
             self.last_packet_time = time.monotonic()
             gap = self._last_seq is not None and msg.seq > self._last_seq + 1
             if gap:
-                self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
+                lost = int(msg.seq - self._last_seq - 1)
+                self.counters['lost_packets'] += lost
+                if self._decoder is not None:
+                    # a lost TIME_HIGH would put the next ≤ 4 ms of events 4 096 µs early
+                    self._decoder[1].resync()
+                self.get_logger().warning(
+                    f'{lost} event packets lost ({self.counters["lost_packets"]} so far; '
+                    'the node is behind — a deeper events history or a slower replay '
+                    'helps): the flashes they touched are not used',
+                    throttle_duration_sec=5.0)
             self._last_seq = int(msg.seq)
             self._last_packet_stamp = msg.header.stamp
             if msg.header.frame_id:
@@ -489,8 +498,12 @@ class SpectralNode(Node):
         band_info = {b.name: (b.wavelength_nm, b.bandwidth_nm) for b in self.calibration.bands}
         band_info.update(sweep.band_info)
         self.counters['replay_sweeps'] += 1
-        self.get_logger().info(f'replayed sweep: {len(goal.bands)} bands, {goal.sweep_bias} '
-                               f'{goal.method_name}, {merged.flash_count()} flashes')
+        damaged = int(merged.counters.get('flashes_damaged', 0))
+        log = self.get_logger().warning if damaged else self.get_logger().info
+        log(f'replayed sweep: {len(goal.bands)} bands, {goal.sweep_bias} '
+            f'{goal.method_name}, {merged.flash_count()} flashes'
+            + (f' ({damaged} more lost packets and were not used: fewer flashes per step, '
+               'noisier bands)' if damaged else ''))
         # stamped with the recording's time (the last packet's header), like depth/image,
         # so that consumers pair the cube with depth images of the same recording
         self.build_and_publish(merged, goal, band_info, lambda stamp, error: None,

@@ -64,11 +64,12 @@ def test_tracker_rebuilds_the_goal_from_states_alone():
     assert all(s.flashes == 1 for s in merged.steps.values())
 
 
-def _replay(ros, segments, states_first=False):
+def _replay(ros, segments, states_first=False, lose=()):
     """Play ``segments`` to a replay-mode spectral node; return (node, cubes received).
 
     ``states_first``: publish every rig state before the node spins once, as when a loaded
-    node falls behind the player (the states wait in the DDS history).
+    node falls behind the player (the states wait in the DDS history). ``lose``: the
+    ``seq`` of packets not sent (lost on the way).
     """
     from evspec_spectral.spectral_node import SpectralNode
     namespace = f'/spectral_replay_{uuid.uuid4().hex[:8]}'     # domains may be shared
@@ -95,7 +96,8 @@ def _replay(ros, segments, states_first=False):
             msg = EventPacket(height=480, width=640, seq=seq, encoding='evt3')
             msg.header.frame_id = 'evspec_camera_optical_frame'
             set_packet_bytes(msg, frame.evt3)
-            packets.publish(msg)
+            if seq not in lose:
+                packets.publish(msg)
             seq += 1
             ros.spin_for(0.01)
     assert ros.spin_until(lambda: cubes, 10.0), spectral.counters
@@ -123,3 +125,17 @@ def test_replay_keeps_every_rig_state_when_the_node_falls_behind(ros):
     cube = cubes[-1]
     assert list(cube.band_names) == ['R', 'G', 'B'], spectral.counters
     assert spectral.counters['replay_sweeps'] == 1
+
+
+def test_replay_after_lost_packets_resyncs_and_uses_only_intact_flashes(ros):
+    goal, segments = record_sweep(steps=4, flashes=2)
+    flash_packets = [i for i, frames in enumerate(
+        [f for _, frames in segments for f in frames])][2:-2]
+    lost = flash_packets[len(flash_packets) // 2]
+    spectral, cubes = _replay(ros, segments, lose={lost})
+    assert spectral.counters['lost_packets'] == 1
+    assert spectral._decoder[1].stats.resyncs == 1
+    values = np.frombuffer(cubes[-1].reflectance, np.float32).reshape(3, 480, 640)
+    x0, y0, w, h = ROI
+    # the step that lost a flash still has its other one: every band complete
+    assert np.isfinite(values[:, y0 + 2:y0 + h - 2, x0 + 2:x0 + w - 2]).mean() > 0.9

@@ -22,7 +22,9 @@ class RecordingChunk:
     """A piece of a recording.
 
     Events (``EVENT_DTYPE``), triggers (``TRIGGER_DTYPE``), rig states ``[(t_us, mode,
-    power)]`` and the packet's recorded stamp [ns] (0 for files).
+    power)]``, the packet's recorded stamp [ns] (0 for files) and, for bags, how many
+    packets the recording lost just before this one (``seq`` gap; the decoder then
+    resynchronises: the events that would need a lost word are dropped, not mistimed).
     """
 
     events: np.ndarray
@@ -30,6 +32,7 @@ class RecordingChunk:
     states: list = field(default_factory=list)
     stamp_ns: int = 0
     frame_id: str = ''
+    lost_before: int = 0
 
 
 def is_bag(path):
@@ -89,6 +92,7 @@ def _iter_bag(path, width, height, event_topic):
         states = [t.name for t in reader.topics() if t.msgtype == RIG_STATE_TYPE]
         decoder = None
         pending = []
+        last_seq = None
         for topic, msgtype, _, cdr in reader.messages(topics=[topics[0], *states]):
             msg = deserialize(cdr, msgtype)
             if msgtype == RIG_STATE_TYPE:
@@ -97,6 +101,12 @@ def _iter_bag(path, width, height, event_topic):
                 continue
             if decoder is None:
                 decoder = PacketDecoder(width or msg.width, height or msg.height)
+            seq = int(getattr(msg, 'seq', 0))
+            lost = seq - last_seq - 1 if seq and last_seq is not None and \
+                seq > last_seq + 1 else 0
+            last_seq = seq or last_seq
+            if lost:
+                decoder.resync()
             payload = np.asarray(msg.events, np.uint8)
             try:
                 events, triggers = decoder.decode(payload, str(msg.encoding), msg.width,
@@ -104,7 +114,8 @@ def _iter_bag(path, width, height, event_topic):
             except PacketError:
                 continue
             stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-            yield RecordingChunk(events, triggers, pending, stamp, str(msg.header.frame_id))
+            yield RecordingChunk(events, triggers, pending, stamp, str(msg.header.frame_id),
+                                 lost)
             pending = []
         if pending:
             yield RecordingChunk(np.zeros(0, decoder_dtype()), np.zeros(0, TRIGGER_DTYPE),

@@ -68,6 +68,15 @@ class PacketDecoder:
         events, triggers = self._decoder(encoding).decode(payload)
         return events, triggers
 
+    def resync(self):
+        """Packets were lost before the next one: every decoder waits for its state again.
+
+        (:meth:`StreamDecoder.resync <evspec_driver.core.stream_decoder.StreamDecoder.
+        resync>`: a lost TIME_HIGH would put the next ≤ 4 ms of events 4 096 µs early.)
+        """
+        for dec in self._decoders.values():
+            dec.resync()
+
     def reset(self):
         """Forget the decoders' time base (after a jump back in time); counters are kept."""
         self._carried = self.counters()

@@ -70,6 +70,8 @@ class DecoderStats:
                      violation the sensor should never emit; time simply follows them).
     trailing_bytes:  bytes left over at :meth:`finish` that do not make up a whole word/record,
                      i.e. the input was truncated.
+    resyncs:         times the caller said packets were lost (``resync``): the words after
+                     that wait for the state they need again (counted in dropped_words).
     """
 
     words: int = 0
@@ -83,6 +85,7 @@ class DecoderStats:
     time_loops: int = 0
     time_backwards: int = 0
     trailing_bytes: int = 0
+    resyncs: int = 0
 
     def as_dict(self):
         """Return the counters as a plain ``dict`` (JSON friendly)."""

@@ -131,17 +131,16 @@ def evt3_decode(words, state, counters, x_limit, y_limit, out_t, out_x, out_y, o
             low = payload
             low_seen = True
         elif word_type == 0x8:
-            if started:
-                if high_raw >= payload + 2048:
-                    loops += 1
-                    counters[C_LOOPS] += 1
-                elif payload < high_raw:
-                    counters[C_BACKWARDS] += 1
-                if payload != high_raw:
-                    low = 0
-            else:
-                started = True
+            # (high_raw is -1 before the stream's first TIME_HIGH; after a resync it is
+            # the last one seen, so the rollover test holds across the gap)
+            if high_raw >= payload + 2048:
+                loops += 1
+                counters[C_LOOPS] += 1
+            elif payload < high_raw:
+                counters[C_BACKWARDS] += 1
+            if payload != high_raw or not started:
                 low = 0
+            started = True
             high_raw = payload
             high_us = (loops * 4096 + payload) * 4096
         elif word_type == 0xA:
@@ -172,8 +171,8 @@ def evt3_decode(words, state, counters, x_limit, y_limit, out_t, out_x, out_y, o
 
 
 # Indices into the EVT 2.0 decoder state vector (int64).
-E2_STARTED, E2_BASE_US, E2_SHIFT_US = 0, 1, 2
-E2_STATE_SIZE = 3
+E2_STARTED, E2_BASE_US, E2_SHIFT_US, E2_SYNCED = 0, 1, 2, 3
+E2_STATE_SIZE = 4
 
 
 @numba.njit(cache=True, nogil=True)
@@ -183,12 +182,13 @@ def evt2_decode(words, state, counters, x_limit, y_limit, max_time_us, loop_thre
     started = state[E2_STARTED] != 0
     base_us = state[E2_BASE_US]
     shift_us = state[E2_SHIFT_US]
+    synced = state[E2_SYNCED] != 0      # the time base is current (not before a resync)
     n_events = 0
     n_triggers = 0
     for i in range(words.size):
         word = np.int64(words[i])
         word_type = word >> 28
-        if not started:
+        if not synced:
             if word_type != 0x8:
                 counters[C_DROPPED] += 1
                 continue
@@ -213,6 +213,7 @@ def evt2_decode(words, state, counters, x_limit, y_limit, max_time_us, loop_thre
                 else:
                     counters[C_BACKWARDS] += 1
             started = True
+            synced = True
             base_us = new_base
         elif word_type == 0xA:
             trig_t[n_triggers] = base_us + ((word >> 22) & 0x3F)
@@ -226,6 +227,7 @@ def evt2_decode(words, state, counters, x_limit, y_limit, max_time_us, loop_thre
     state[E2_STARTED] = 1 if started else 0
     state[E2_BASE_US] = base_us
     state[E2_SHIFT_US] = shift_us
+    state[E2_SYNCED] = 1 if synced else 0
     return n_events, n_triggers
 
 

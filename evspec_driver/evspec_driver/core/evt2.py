@@ -58,12 +58,18 @@ class Evt2Decoder(StreamDecoder):
     def _reset_state(self):
         super()._reset_state()
         self._started = False
+        self._synced = False     # the time base is current (False before a TIME_HIGH)
         self._base_us = 0        # last TIME_HIGH << 6, rollover-extended [us]
         self._shift_us = 0       # rollovers so far * 2**34 [us]
 
+    def _resync_state(self):
+        # the next TIME_HIGH (≤ 64 µs away) sets the base again; rollovers still counted
+        self._synced = False
+
     def _decode_words_numba(self, words):
         kernels = numba_kernels()
-        state = np.array([self._started, self._base_us, self._shift_us], dtype=np.int64)
+        state = np.array([self._started, self._base_us, self._shift_us, self._synced],
+                         dtype=np.int64)
         counters = np.zeros(kernels.COUNTER_SIZE, dtype=np.int64)
         events = kernels.record_buffer(words.size, EVENT_DTYPE)
         # Triggers are rare: bound them with a cheap count instead of allocating n records.
@@ -76,6 +82,7 @@ class Evt2Decoder(StreamDecoder):
         self._started = bool(state[0])
         self._base_us = int(state[1])
         self._shift_us = int(state[2])
+        self._synced = bool(state[3])
         _add_counters(self.stats, counters, kernels, words.size, n_events, n_triggers)
         return _trimmed(events, n_events), _trimmed(triggers, n_triggers)
 
@@ -83,7 +90,7 @@ class Evt2Decoder(StreamDecoder):
         stats = self.stats
         stats.words += words.size
         word_type = words >> 28
-        if not self._started:
+        if not self._synced:
             is_high = word_type == TYPE_TIME_HIGH
             if not is_high.any():
                 stats.dropped_words += words.size
@@ -110,7 +117,7 @@ class Evt2Decoder(StreamDecoder):
         bases[1:] = base
         segment_length = np.diff(np.concatenate(([0], high_pos, [words.size])))
         base_of_word = np.repeat(bases, segment_length)
-        self._started = True
+        self._started = self._synced = True
         if base.size:
             self._base_us = int(base[-1])
             self._shift_us = int(shift[-1])

@@ -209,10 +209,19 @@ class Evt3Decoder(StreamDecoder):
         self._vector_advance = 0     # columns advanced by vectors since that base [pixels]
         self._vector_base_seen = False
 
+    def _resync_state(self):
+        # as at the stream's start (a TIME_HIGH, then a TIME_LOW, an ADDR_Y and a
+        # VECT_BASE_X before the events that need them), the rollover count kept: the next
+        # TIME_HIGH is checked against the last one
+        self._started = False
+        self._time_low_seen = False
+        self._row_kind = _ROW_NONE
+        self._vector_base_seen = False
+
     @property
     def last_time_us(self):
         """Sensor time [us] after the last decoded word, or ``None`` before any time base."""
-        if not self._started:
+        if self._time_high_raw < 0:
             return None
         return self._time_high_us + self._time_low
 

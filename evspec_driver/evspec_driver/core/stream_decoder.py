@@ -53,6 +53,26 @@ class StreamDecoder:
         self.stats = DecoderStats()
         self._reset_state()
 
+    def resync(self):
+        """Say that packets were lost before the next one (a ``seq`` gap): resynchronise.
+
+        The words of a lost packet may have moved the state the next words rely on — a
+        TIME_HIGH (EVT 3.0: 4 096 µs; without it the next ≤ 4 ms of events come out
+        4 096 µs early), a row, a vector base — so until the stream sets each of them again
+        the words that need it are dropped (``stats.dropped_words``; EVT 3.0: ≤ 4.1 ms of
+        events, EVT 2.0: ≤ 64 µs). The rollover count is kept (a gap shorter than a
+        rollover, 16.8 s / 4.8 h, is followed exactly); a half word left from the packet
+        before is dropped. Counted in ``stats.resyncs``.
+        """
+        self.stats.resyncs += 1
+        if self._pending:
+            self.stats.dropped_words += 1
+            self._pending = b''
+        self._resync_state()
+
+    def _resync_state(self):
+        raise NotImplementedError
+
     def decode(self, data):
         """Decode one packet.
 
