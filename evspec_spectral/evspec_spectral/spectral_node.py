@@ -502,7 +502,7 @@ class SpectralNode(Node):
         log = self.get_logger().warning if damaged else self.get_logger().info
         log(f'replayed sweep: {len(goal.bands)} bands, {goal.sweep_bias} '
             f'{goal.method_name}, {merged.flash_count()} flashes'
-            + (f' ({damaged} more lost packets and were not used: fewer flashes per step, '
+            + (f' ({damaged} more were hit by lost packets and not used: fewer flashes per step, '
                'noisier bands)' if damaged else ''))
         # stamped with the recording's time (the last packet's header), like depth/image,
         # so that consumers pair the cube with depth images of the same recording
