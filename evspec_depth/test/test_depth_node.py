@@ -63,6 +63,17 @@ def _packet(payload, encoding='evt3', width=640, height=480, seq=0):
     return set_packet_bytes(msg, payload)
 
 
+def _replay_node(ros, client_name):
+    """A depth node that processes every scan, and the depth images a client receives."""
+    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
+        Parameter('skip_when_behind', value=False)]))
+    client = ros.add(Node(client_name, context=ros.context))
+    images = []
+    client.create_subscription(Image, 'depth/image', images.append, SENSOR_QOS)
+    assert ros.spin_until(lambda: depth.count_subscribers('depth/image') > 0, 10.0)
+    return depth, images
+
+
 def test_bad_input_is_counted_and_dropped(ros, plane_frames):
     from diagnostic_msgs.msg import DiagnosticArray
 
@@ -201,12 +212,7 @@ def test_a_lost_time_high_mistimes_nothing_in_the_published_depth(ros, plane_fra
     holds_high = [i for i, w in enumerate(words[:len(words) // 2])
                   if i > 2 and np.any(w >> 12 == 0x8) and np.any(w >> 12 == 0x4)]
     withheld = holds_high[len(holds_high) // 2]
-    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
-        Parameter('skip_when_behind', value=False)]))
-    client = ros.add(Node('resync_client', context=ros.context))
-    images = []
-    client.create_subscription(Image, 'depth/image', images.append, SENSOR_QOS)
-    assert ros.spin_until(lambda: depth.count_subscribers('depth/image') > 0, 10.0)
+    depth, images = _replay_node(ros, 'resync_client')
     for seq, payload in enumerate(payloads):
         if seq != withheld:
             depth._on_events(_packet(payload, seq=seq))
@@ -231,12 +237,7 @@ def test_a_node_joining_a_running_stream_waits_for_its_first_trigger(ros, plane_
     frames, _ = plane_frames
     packetizer = EventPacketizer(1000, 200000, 640, 480)
     payloads = [c.payload for f in frames for c in packetizer.feed(f.events, f.triggers)]
-    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
-        Parameter('skip_when_behind', value=False)]))
-    client = ros.add(Node('join_client', context=ros.context))
-    images = []
-    client.create_subscription(Image, 'depth/image', images.append, SENSOR_QOS)
-    assert ros.spin_until(lambda: depth.count_subscribers('depth/image') > 0, 10.0)
+    depth, images = _replay_node(ros, 'join_client')
     start = 3                                # packets 0-2 went out before it subscribed
     for seq, payload in enumerate(payloads[start:], start):
         depth._on_events(_packet(payload, seq=seq))
