@@ -87,16 +87,27 @@ def test_evt3_resync_gives_the_same_events_on_both_backends():
     if 'numba' not in AVAILABLE_BACKENDS:
         pytest.skip('numba not importable')
     rng = np.random.default_rng(2)
-    packets = evt3_packets(random_events(rng, 0, 40_000, 60_000), packet_us=700)
-    lost = {3, 4, 11, 25, 26, 27}
+    # cut anywhere between words (not only at time words): every state a loss can leave
+    words = b''.join(evt3_packets(random_events(rng, 0, 40_000, 60_000)))
+    cuts = np.sort(rng.choice(np.arange(1, len(words) // 2), 80, replace=False)) * 2
+    packets = [words[a:b] for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(words)])]
+    lost = set(rng.choice(np.arange(1, len(packets)), 20, replace=False).tolist())
     results = {}
     for backend in ('numba', 'numpy'):
         decoder = Evt3Decoder(640, 480, backend=backend)
-        results[backend] = (np.concatenate([e for e, _ in
-                                            decode_with_losses(decoder, packets, lost)]),
-                            decoder.stats.as_dict())
+        times = []
+        for i, packet in enumerate(packets):
+            if i in lost:
+                continue
+            if i - 1 in lost:
+                decoder.resync()
+            decoded, _ = decoder.decode(packet)
+            times.append((decoded, decoder.last_time_us))
+        results[backend] = (np.concatenate([e for e, _ in times]),
+                            decoder.stats.as_dict(), [t for _, t in times])
     assert np.array_equal(results['numba'][0], results['numpy'][0])
     assert results['numba'][1] == results['numpy'][1]
+    assert results['numba'][2] == results['numpy'][2]       # the time it carries on from
 
 
 @pytest.mark.parametrize('backend', AVAILABLE_BACKENDS)

@@ -138,7 +138,7 @@ def evt3_decode(words, state, counters, x_limit, y_limit, out_t, out_x, out_y, o
                 counters[C_LOOPS] += 1
             elif payload < high_raw:
                 counters[C_BACKWARDS] += 1
-            if payload != high_raw or not started:
+            if payload != high_raw:
                 low = 0
             started = True
             high_raw = payload
