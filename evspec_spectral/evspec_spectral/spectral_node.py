@@ -368,8 +368,8 @@ class SpectralNode(Node):
                     # a lost TIME_HIGH would put the next ≤ 4 ms of events 4 096 µs early
                     self._decoder[1].resync()
                 self.get_logger().warning(
-                    f'{lost} event packets lost ({self.counters["lost_packets"]} so far; '
-                    'the node is behind — a deeper events history or a slower replay '
+                    f'{lost} event packets lost ({self.counters["lost_packets"]} so far: '
+                    'the node fell behind the stream; on bag replay a lower driver rate '
                     'helps): the flashes they touched are not used',
                     throttle_duration_sec=5.0)
             self._last_seq = int(msg.seq)
