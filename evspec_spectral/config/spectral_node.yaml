@@ -21,3 +21,4 @@ evspec_spectral:
     rgb_exposure: 1.0
     frame_id: evspec_camera_optical_frame
     event_camera_topic: event_camera/events   # event_camera_msgs/EventPacket (metavision_driver), when installed; '' = off
+    events_history: 500                       # packets kept while busy [1-10000]; 2000 on a loaded bag replay

@@ -96,6 +96,7 @@ class SpectralConfig:
     rgb_exposure: float
     frame_id: str
     event_camera_topic: str
+    events_history: int
 
 
 def parse_biases(text):
@@ -148,11 +149,12 @@ class SpectralNode(Node):
         self._rgb_pub = self.create_publisher(Image, 'spectral/rgb', reliable_qos(2))
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # deep queue: a cube being built or a slow turn must not cost packets (each lost
-        # packet spoils a flash); 1 ms packets → half a second of stream
-        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(500))
+        # packet spoils a flash); 500 packets of 1 ms → half a second of stream
+        history = self.config.events_history
+        self.create_subscription(EventPacket, 'events', self._on_events, events_qos(history))
         if EcosystemEventPacket is not None and self.config.event_camera_topic:
             self.create_subscription(EcosystemEventPacket, self.config.event_camera_topic,
-                                     self._on_events, events_qos(500))
+                                     self._on_events, events_qos(history))
         self.create_subscription(RigState, 'rig_state', self._on_rig_state,
                                  rig_state_qos())
         self.tracker = None
@@ -240,6 +242,11 @@ class SpectralNode(Node):
                                            'event_camera_msgs/EventPacket topic (used when '
                                            'that package is importable); empty = off',
                                            read_only=True),
+            events_history=declare_int(self, 'events_history', 500, 1, 10000,
+                                       'packets the events reader keeps while the node is '
+                                       'busy [packets]; older ones are lost (counted, their '
+                                       'flashes not used): 2000 on a loaded bag replay',
+                                       read_only=True),
         )
         self._check_config(config)
         return config

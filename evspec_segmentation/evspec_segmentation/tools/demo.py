@@ -394,6 +394,10 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     # generous timeouts: on a loaded 2-core machine the rig simulation runs slower than real time
     spectral = {'mode': 'live' if live else 'replay', 'step_timeout_s': 30.0,
                 'driver_timeout_s': 10.0}
+    if not live:
+        # replay loses nothing it can keep: on one loaded core the sweep's flood flashes
+        # (18 Mev/s) left the spectral node > 500 packets behind (669 lost, IoU leaf 0)
+        spectral['events_history'] = 2000
     depth = {} if live else {'skip_when_behind': False, 'events_history': 1000}
     nodes = {'depth_node': depth, 'spectral_node': spectral}
     if not chart:
