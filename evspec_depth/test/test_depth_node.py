@@ -64,7 +64,7 @@ def _packet(payload, encoding='evt3', width=640, height=480, seq=0):
 
 
 def _replay_node(ros, client_name):
-    """A depth node that processes every scan, and the depth images a client receives."""
+    """Start a depth node that processes every scan; return it and a client's depth images."""
     depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
         Parameter('skip_when_behind', value=False)]))
     client = ros.add(Node(client_name, context=ros.context))
