@@ -29,14 +29,14 @@ def warm_driver():
 
 def warm_depth():
     """Load every kernel depth_node loads in its constructor, with the node's defaults."""
-    from evspec_depth.core.pipeline import DepthConfig
+    from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
     from evspec_depth.core.readout import ReadoutMonitor
-    from evspec_depth.core.stream import DepthStream, PacketDecoder
+    from evspec_depth.core.stream import PacketDecoder
+    from evspec_depth.depth_node import load_kernels
     from evspec_driver.core.calibration import load_calibration
     calibration = load_calibration('portable')
     PacketDecoder(int(calibration.camera.width), int(calibration.camera.height))
-    ReadoutMonitor().warm_up()
-    DepthStream(calibration, DepthConfig()).estimator.warm_up()
+    load_kernels(DepthEstimator(calibration, DepthConfig()), ReadoutMonitor())
 
 
 PARTS = {'driver': warm_driver, 'depth': warm_depth}

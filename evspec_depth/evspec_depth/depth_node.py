@@ -40,6 +40,7 @@ from evspec_depth.core.stream import DepthStream, PacketDecoder, PacketError
 from evspec_depth.core.time_map import TIME_STATISTICS
 from evspec_driver.conversions import PacketFormatError, packet_words
 from evspec_driver.core.calibration import load_calibration
+from evspec_driver.core.packets import packets_lost
 from evspec_driver.ros_utils import (SENSOR_QOS, declare_bool, declare_float, declare_int,
                                      declare_str, diagnostic_array, events_qos, latched_qos,
                                      reliable_qos, rig_state_qos, run_node)
@@ -96,6 +97,23 @@ class _Token:
     after_loss: bool = False
 
 
+def load_kernels(estimator, readout):
+    """Load every numba kernel the node runs, now rather than on the first scan.
+
+    With a cold numba cache (the first start after an install) compiling one holds the GIL
+    for seconds while packets arrive; ``make setup`` runs this for the installed package
+    (``scripts/warm_kernels.py``). ``estimator``: the stream's
+    :class:`~evspec_depth.core.pipeline.DepthEstimator`; ``readout``: the node's
+    :class:`~evspec_depth.core.readout.ReadoutMonitor`. The packet decoders' kernels load
+    when :class:`~evspec_depth.core.stream.PacketDecoder` is made.
+    """
+    readout.warm_up()
+    warm = estimator.warm_up()
+    g = estimator.geometry
+    conv.depth_image_msg(warm.depth, Header())
+    conv.pointcloud_msg(warm.depth, g.ray_x, g.ray_y, Header())
+
+
 class DepthNode(Node):
     """Turns projector scans seen as events into depth images and point clouds."""
 
@@ -112,13 +130,8 @@ class DepthNode(Node):
                                   nominal_depth_m=self.node_config.nominal_depth_m)
         self.decoder = PacketDecoder(self.width, self.height)
         self.readout = ReadoutMonitor(self.node_config.readout_limit_mev_s)
-        self.readout.warm_up()
         self.geometry = self.stream.estimator.geometry
-        # load the kernels now, not on the first scan: compiling one (a cold numba cache,
-        # the first run after an install) holds the GIL for seconds while packets arrive
-        warm = self.stream.estimator.warm_up()
-        conv.depth_image_msg(warm.depth, Header())
-        conv.pointcloud_msg(warm.depth, self.geometry.ray_x, self.geometry.ray_y, Header())
+        load_kernels(self.stream.estimator, self.readout)
         self.frame_id = self.node_config.frame_id or cam.frame_id or \
             'evspec_camera_optical_frame'
         self.counters = collections.Counter()
@@ -327,8 +340,9 @@ class DepthNode(Node):
                        'so far)', error=True)
             return
         self.counters['packets'] += 1
-        if msg.seq and self._last_seq is not None and msg.seq > self._last_seq + 1:
-            self.counters['lost_packets'] += int(msg.seq - self._last_seq - 1)
+        lost = packets_lost(self._last_seq, msg.seq)
+        if lost:
+            self.counters['lost_packets'] += lost
             self._loss_pending = True
             # a lost TIME_HIGH would decode the next ≤ 4 ms of events 4 096 µs early
             self.decoder.resync()

@@ -37,8 +37,7 @@ def evt3_packets(events, packet_us=1000):
 
 def decode_with_losses(decoder, packets, lost, resync=True):
     """Per kept packet: (events decoded, the same packet's events without any loss)."""
-    truth = Evt3Decoder(640, 480, backend=decoder.backend) if isinstance(
-        decoder, Evt3Decoder) else Evt2Decoder(640, 480, backend=decoder.backend)
+    truth = type(decoder)(640, 480, backend=decoder.backend)
     out = []
     for i, packet in enumerate(packets):
         expected, _ = truth.decode(packet)

@@ -35,6 +35,7 @@ from rclpy.task import Future
 from evspec_driver.conversions import PacketFormatError, packet_words
 from evspec_driver.core.calibration import load_calibration
 from evspec_driver.core.event_sources import PROJECTOR_MODE_NAMES, snapshot_from_rig_state
+from evspec_driver.core.packets import packets_lost
 from evspec_driver.core.stream_decoder import warm_up_kernels
 from evspec_driver.ros_utils import (declare_bool, declare_float, declare_int, declare_str,
                                      diagnostic_array, events_qos, reliable_qos,
@@ -367,9 +368,9 @@ class SpectralNode(Node):
     def _on_events(self, msg):
         with self._lock:
             self.last_packet_time = time.monotonic()
-            gap = self._last_seq is not None and msg.seq > self._last_seq + 1
+            lost = packets_lost(self._last_seq, msg.seq)
+            gap = lost > 0
             if gap:
-                lost = int(msg.seq - self._last_seq - 1)
                 self.counters['lost_packets'] += lost
                 if self._decoder is not None:
                     # a lost TIME_HIGH would put the next ≤ 4 ms of events 4 096 µs early

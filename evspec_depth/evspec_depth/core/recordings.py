@@ -77,6 +77,7 @@ def recording_geometry(path):
 
 def _iter_bag(path, width, height, event_topic):
     from evspec_driver.core.bags import RIG_STATE_TYPE, BagError, BagReader, deserialize
+    from evspec_driver.core.packets import packets_lost
     from .stream import PacketDecoder, PacketError
     try:
         reader = BagReader(path)
@@ -102,8 +103,7 @@ def _iter_bag(path, width, height, event_topic):
             if decoder is None:
                 decoder = PacketDecoder(width or msg.width, height or msg.height)
             seq = int(getattr(msg, 'seq', 0))
-            lost = seq - last_seq - 1 if seq and last_seq is not None and \
-                seq > last_seq + 1 else 0
+            lost = packets_lost(last_seq, seq)
             last_seq = seq or last_seq
             if lost:
                 decoder.resync()

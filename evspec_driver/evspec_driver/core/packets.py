@@ -23,6 +23,19 @@ from .evt3 import (TIME_LOOP_US, TYPE_ADDR_X, TYPE_TIME_HIGH, TYPE_TIME_LOW, TYP
 _POPCOUNT_12 = np.array([bin(i).count('1') for i in range(1 << 12)], dtype=np.int64)
 
 
+def packets_lost(previous_seq, seq):
+    """Packets missing between the packet numbered ``previous_seq`` and the next, ``seq``.
+
+    0 for the first packet (``previous_seq`` None), for an unnumbered one (``seq`` 0) and
+    when ``seq`` does not move forward (a driver restart, a bag loop: the consumers' time
+    jump handling takes those). A consumer that gets > 0 resynchronises its decoder
+    (:meth:`~.stream_decoder.StreamDecoder.resync`) before decoding the packet.
+    """
+    if previous_seq is None or not seq or seq <= previous_seq + 1:
+        return 0
+    return int(seq - previous_seq - 1)
+
+
 @dataclass(frozen=True)
 class EventChunk:
     """One packet's worth of EVT 3.0 words.

@@ -187,11 +187,10 @@ def main(argv=None):
             time.sleep(1.0)  # the recorder subscribes as soon as publishers appear
     print(f'running the virtual rig live for {args.seconds:g} s (scene {args.scene}) ...',
           flush=True)
-    expected = {'evspec_' + package.split('_', 1)[1] for package in NODES}
+    expected = set(NODES)       # each node reports under its package's name
     reporting, in_graph, driver = _watch_graph(args.domain_id, expected, args.seconds)
     codes = _stop(processes)
-    silent = {exe for package, exe in NODES.items()
-              if 'evspec_' + package.split('_', 1)[1] not in reporting}
+    silent = {exe for package, exe in NODES.items() if package not in reporting}
     failures = {name: _log_tail(logs / f'{name}.log') for name in processes
                 if codes[name] != 0 or name in silent}
     summary = {'versions': versions, 'executables': executables,
