@@ -30,6 +30,7 @@ line: ``Z = d(ℓ) / (n(ℓ) · (x, y, 1))`` — depth along the camera's optica
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -81,6 +82,16 @@ class ScanGeometry:
     @property
     def shape(self):
         return (self.height, self.width)
+
+    @cached_property
+    def uniform_starts(self):
+        """Tell whether line ``k`` starts at ``scan_start_us + k · line_period_us`` (±1e-6 µs).
+
+        The fast kernels need it; computed once per geometry (an ``allclose`` over the
+        line table per call cost ≈ 0.1 ms a scan).
+        """
+        nominal = self.scan_start_us + np.arange(self.lines) * self.line_period_us
+        return bool(np.allclose(self.line_start_us, nominal, atol=1e-6))
 
 
 def build_geometry(calib, plane_table_steps=16, nominal_depth_m=NOMINAL_DEPTH_M):

@@ -44,15 +44,10 @@ def _line_depth_numpy(line, g, sel=(slice(None),)):
     return np.where(np.isfinite(z) & (z > 0), z, np.nan)
 
 
-def _uniform_starts(g):
-    nominal = g.scan_start_us + np.arange(g.lines) * g.line_period_us
-    return bool(np.allclose(g.line_start_us, nominal, atol=1e-6))
-
-
 def _finish_decode(tv, k, r, g, sel=(slice(None),)):
     """Apply the line-start table, validity; → (line int64 (-1), residual, depth)."""
     inside = (k >= 0) & (k < g.lines)
-    if not _uniform_starts(g):
+    if not g.uniform_starts:
         ki = np.clip(k, 0, g.lines - 1).astype(np.int64)
         r = r + (g.scan_start_us + k * g.line_period_us) - g.line_start_us[ki]
     ok = np.isfinite(tv) & inside & (np.abs(r) <= g.line_period_us)
@@ -87,7 +82,7 @@ def decode_lines(tmap, latency_us, geometry, inverse_reflectance=None, prior=Non
     g = geometry
     correct = inverse_reflectance is not None and prior is not None
     simple_law = not correct or len(prior.coeffs) <= 1
-    if resolve_backend(backend) == 'numba' and simple_law and _uniform_starts(g):
+    if resolve_backend(backend) == 'numba' and simple_law and g.uniform_starts:
         empty = np.zeros((0, 0), np.float32)
         numba_kernels().decode_lines(
             tmap, latency_us, inverse_reflectance if correct else empty,
@@ -133,7 +128,7 @@ def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, back
         return int(numba_kernels().redecode_layer(
             tmap, depth, line, resid, int(block), int(nbx), layer.bin, layer.latency_us,
             layer.inverse_reflectance, INVERSE_DEPTH_BIN, float(prior.offset_us), coeffs,
-            g.phase_even_us, g.phase_odd_us, g.line_start_us, _uniform_starts(g),
+            g.phase_even_us, g.phase_odd_us, g.line_start_us, g.uniform_starts,
             g.scan_start_us, g.line_period_us, g.line_centre, g.line_focal, g.coef_alpha,
             g.coef_beta, g.ray_a, g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2,
             floor_tolerance_us is not None, float(prior.reflectance_max),
@@ -186,7 +181,7 @@ def enforce_latency_floor(tmap, line, resid, depth, geometry, prior, tolerance_u
     """
     g = geometry
     coeffs = np.asarray(prior.coeffs, np.float64)
-    if resolve_backend(backend) == 'numba' and _uniform_starts(g) and coeffs.size <= 3:
+    if resolve_backend(backend) == 'numba' and g.uniform_starts and coeffs.size <= 3:
         return int(numba_kernels().enforce_latency_floor(
             tmap, line, resid, depth, g.phase_even_us, g.phase_odd_us, g.line_start_us,
             g.scan_start_us, g.line_period_us, g.ray_a, g.ray_b, g.line_centre,

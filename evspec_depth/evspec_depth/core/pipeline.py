@@ -250,7 +250,6 @@ class DepthEstimator:
                                          c.latency_block_px)
         self.scan_window_us = float(c.scan_window_us or self.geometry.frame_period_us)
         self._scratch = None
-        self._uniform_starts = ln._uniform_starts(self.geometry)
         self._monotone = se.line_depth_monotonicity(self.geometry)
         self._row_slope = ln.line_row_slope(self.geometry)
         self.row_complete_us = self._row_completion_us()
@@ -543,7 +542,7 @@ class DepthEstimator:
         """Integer lines with the numba kernel into reused scratch (numpy when it can't)."""
         g = self.geometry
         correct = field_.inverse_reflectance is not None
-        if (correct and len(prior.coeffs) > 1) or not self._uniform_starts:
+        if (correct and len(prior.coeffs) > 1) or not self.geometry.uniform_starts:
             return ln.decode_lines(tmap, field_.pixel_us, g, field_.inverse_reflectance,
                                    prior, self.backend)
         b = self._buffers()
