@@ -1689,6 +1689,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     track = suspects.size > 0
     clear = track and clear_suspects
     candidate = np.ones(width, np.uint8)
+    visit = np.empty(width, np.int64)
     column_extreme = np.empty(width, np.float32)
     rounded_counts = np.zeros(COUNTED_SPAN, np.int32)
     for v in range(height):
@@ -1709,9 +1710,16 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                 for u in range(width):
                     if not gated or gate[v, u]:
                         suspects[v, u] = 0
-        for u in range(width):
-            if dense and candidate[u] == 0:
+            # the candidates the gate leaves open, listed (branch free): most dense rows
+            # have none, the others visit only those
+            todo = 0
+            for u in range(width):
+                visit[todo] = u
+                todo += np.int32(candidate[u] & (gate[v, u] if gated else np.uint8(1)))
+            if todo == 0:
                 continue
+        for i in range(todo if dense else width):
+            u = visit[i] if dense else i
             if gated and gate[v, u] == 0:
                 continue
             if clear:
