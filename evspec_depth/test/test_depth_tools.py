@@ -166,7 +166,9 @@ def test_depth_bench_live_part_on_a_replayed_bag(ros_domain_id):
     from evspec_depth.tools.depth_bench import live_latency
     out = live_latency('plane', 0.6, 2.0, rate=0.25, config=DepthConfig(envelope=False),
                        source='bag', bag_frames=4, domain_id=ros_domain_id)
-    assert out['live_source'] == 'bag' and out['latency_ms'] is None
+    assert out['live_source'] == 'bag'
+    # restamped as published: receive − stamp is scan end → depth image, as live
+    assert 0 < out['latency_ms'] < 5000
     assert out['scans_per_s'] > 0 and out['node_latency_median_ms'] > 0
 
 

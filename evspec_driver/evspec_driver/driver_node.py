@@ -59,6 +59,7 @@ class DriverConfig:
     realtime: bool
     rate: float
     loop: bool
+    restamp: bool
     start_delay_s: float
     wait_for_subscribers: int
     packet_time_us: int
@@ -146,6 +147,10 @@ class DriverNode(Node):
                                read_only=True),
             loop=declare_bool(self, 'loop', False, 'replay: restart at the end',
                               read_only=True),
+            restamp=declare_bool(self, 'restamp', False,
+                                 'bag replay: stamp packets with the time they are published '
+                                 '(a live-looking stream) instead of the recorded stamps',
+                                 read_only=True),
             start_delay_s=declare_float(self, 'start_delay_s', 0.0, 0.0, 60.0,
                                         'raw / bag replay: wait this long before the first '
                                         'packet so subscribers can connect [s]',
@@ -301,7 +306,7 @@ class DriverNode(Node):
         stamp = self.get_clock().now().to_msg()
         if isinstance(item, BagPacket):
             chunk = item.chunk
-            if item.stamp_ns:
+            if item.stamp_ns and not self.config.restamp:
                 stamp.sec, stamp.nanosec = divmod(item.stamp_ns, 1_000_000_000)
         else:
             chunk = item

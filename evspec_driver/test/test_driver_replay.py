@@ -1,6 +1,7 @@
 """driver_node replay backends (raw, bag): streams, state, refusals, drops, bad input."""
 
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -203,6 +204,20 @@ def test_bag_backend_replays_packets_and_recorded_states_in_step(ros, tmp_path, 
     assert [s.sweep_step for s in recorded] == [0, 3]
     assert recorded[1].bias_values[0] == 403 and recorded[1].band_name == 'green'
     assert received['events'][2].header.stamp.nanosec == 2  # the recorded stamp
+
+
+def test_bag_backend_restamp_stamps_packets_when_published(ros, tmp_path):
+    events = synthetic_events(30_000)
+    path = _bag_with_states(tmp_path / 'bag', events)
+    _, received = listen(ros)
+    before_ns = time.time_ns()      # the node's clock: system time (no use_sim_time)
+    node = driver(ros, backend='bag', input_path=str(path), rate=4.0, restamp=True)
+    assert ros.spin_until(all_published(node, received, events.size), 20.0)
+    after_ns = time.time_ns()
+    assert np.array_equal(decoded(received['events']), events)
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in received['events']]
+    assert stamps == sorted(stamps)
+    assert before_ns <= stamps[0] and stamps[-1] <= after_ns     # not the recorded 1 s + i ns
 
 
 @pytest.mark.parametrize('params, expected', [

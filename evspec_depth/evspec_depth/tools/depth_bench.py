@@ -71,8 +71,7 @@ def build_parser():
     parser.add_argument('--live-source', choices=('sim', 'bag'), default='sim',
                         help='live part: driver_node simulating the rig (sim), or replaying '
                              'a bag of the same scene recorded first (bag: no simulation '
-                             'cost on the machine; header stamps are the recording\'s, so '
-                             'only the node part is measured)')
+                             'cost on the machine; its packets restamped as published)')
     parser.add_argument('--executor', choices=('single', 'events'), default='single',
                         help="live part: depth_node's executor (single = ros2 run's "
                              "SingleThreadedExecutor; events = rclpy's experimental "
@@ -196,8 +195,9 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
     depth_node and the measuring subscriber share this process; with ``separate_driver``
     false driver_node runs here too. ``config``: the DepthConfig whose options depth_node
     gets; ``source`` ``bag``: driver_node replays (looped) a bag of ``bag_frames`` scans of
-    the scene recorded first — receive − stamp is then not measured (the stamps are the
-    recording's), the node part is. ``domain_id``: the private ROS domain (default: from
+    the scene recorded first, restamped as published (``restamp``), so receive − stamp is
+    scan end → depth image as with the virtual rig, without its simulation competing for
+    the CPU. ``domain_id``: the private ROS domain (default: from
     the process id); ``executor``: what depth_node spins on (``single``, as ``ros2 run``
     does; ``events``: rclpy's experimental EventsExecutor).
     """
@@ -207,8 +207,7 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
             bag = record_bag(scene, distance_m, bag_frames, seed, tmp)
             out = live_latency(scene, distance_m, seconds, rate, True, packet_time_us,
                                config, source=bag, domain_id=domain_id, executor=executor)
-        out.update(latency_ms=None, latency_p95_ms=None, live_source='bag',
-                   bag_frames=int(bag_frames))
+        out.update(live_source='bag', bag_frames=int(bag_frames))
         return out
     bag_path = None if source == 'sim' else source
     import threading
@@ -331,8 +330,8 @@ def record_bag(scene, distance_m, frames, seed, folder):
 def _start_driver(domain_id, scene, distance_m, rate, packet_time_us, bag_path=None):
     """Start driver_node as its own process on ``domain_id``, loopback only.
 
-    The virtual rig, or with ``bag_path`` the bag's replay (looped, once depth_node's
-    subscription is matched).
+    The virtual rig, or with ``bag_path`` the bag's replay (looped, restamped, once
+    depth_node's subscription is matched).
     """
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
@@ -342,7 +341,7 @@ def _start_driver(domain_id, scene, distance_m, rate, packet_time_us, bag_path=N
                '-p', f'rate:={float(rate)}', '-p', f'packet_time_us:={int(packet_time_us)}']
     if bag_path is not None:
         command += ['-p', 'backend:=bag', '-p', f'input_path:={bag_path}', '-p', 'loop:=true',
-                    '-p', 'wait_for_subscribers:=1']
+                    '-p', 'restamp:=true', '-p', 'wait_for_subscribers:=1']
     return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL)
 
 
