@@ -128,25 +128,34 @@ def block_hough_rows(tmap, phase_even, phase_odd, scan_start_us, line_period_us,
     inv_period = 1.0 / period
     for v in range(row_from, row_to):
         brow = (v // block) * nbx
-        for u in range(0, width, row_step):
-            tv = tmap[v, u]
-            if not (tv == tv):
-                continue
-            b = brow + u // block
-            a0 = tv - scan_start_us - phase_even[v, u]
-            a1 = tv - scan_start_us - phase_odd[v, u] - line_period_us
-            f0 = a0 * inv_period
-            f1 = a1 * inv_period
-            i0 = int((f0 - np.floor(f0)) * nbins)
-            i1 = int((f1 - np.floor(f1)) * nbins)
-            if i0 >= nbins:
-                i0 = nbins - 1
-            if i1 >= nbins:
-                i1 = nbins - 1
-            hist[b, i0] += 1.0
-            hist[b, i1] += 1.0
-            tsum[b] += tv
-            tcount[b] += 1
+        for bx in range(nbx):
+            # one block's votes of the row: its time sum and count kept in registers
+            # (the same additions in the same order as one pixel at a time)
+            b = brow + bx
+            first = bx * block
+            first = (first + row_step - 1) // row_step * row_step
+            s = tsum[b]
+            n = tcount[b]
+            for u in range(first, min((bx + 1) * block, width), row_step):
+                tv = tmap[v, u]
+                if not (tv == tv):
+                    continue
+                a0 = tv - scan_start_us - phase_even[v, u]
+                a1 = tv - scan_start_us - phase_odd[v, u] - line_period_us
+                f0 = a0 * inv_period
+                f1 = a1 * inv_period
+                i0 = int((f0 - np.floor(f0)) * nbins)
+                i1 = int((f1 - np.floor(f1)) * nbins)
+                if i0 >= nbins:
+                    i0 = nbins - 1
+                if i1 >= nbins:
+                    i1 = nbins - 1
+                hist[b, i0] += 1.0
+                hist[b, i1] += 1.0
+                s += tv
+                n += 1
+            tsum[b] = s
+            tcount[b] = n
 
 
 @_jit
