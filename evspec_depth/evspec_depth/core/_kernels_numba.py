@@ -1163,9 +1163,9 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     Rows are read top to bottom; row ``v`` is finished once row ``v + half`` is read. Per
     column a running sum of the integer lines over the last ``2·half + 1`` rows gives the
     fit of every full window (all rows in the pixel's run: the window mean, no slope);
-    clipped windows (run ends, few: scalar) fit a line through the window's integer
-    moments, its Σ k and Σ j·k summed over its rows and the row sums in closed form
-    (exact, so the same fit as the column code). Pixels more than ``reject`` off their
+    clipped windows (run ends) fit a line from column prefix sums of the lines (a ring of
+    ``2·half + 2`` rows: two differences per window, the row moments in closed form, all
+    integers, so the same fit as summing the window). Pixels more than ``reject`` off their
     fit are listed in ``flagged``; afterwards every pixel whose window holds one is fitted
     again without them (the column code's second fit; windows without one keep their first
     fit, as there) — rare: isolated off-by-one decodes. Each row is done in short straight
@@ -1193,6 +1193,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     rejected = 0
     valid = 0
     lag = half if refine else 0
+    # column prefix sums of the lines (Σ k, Σ j·k over rows ≤ j; int64) for the rows a
+    # clipped window can reach, in a ring of 2·half + 2 rows: a window's moments are two
+    # differences, and its run-relative moments follow exactly (integers)
+    ring = 2 * half + 2
+    prefix_k = np.zeros((ring, width if refine else 0), np.int64)
+    prefix_jk = np.zeros((ring, width if refine else 0), np.int64)
     line_row = np.empty(width, np.float32)
     centre32 = np.float32(line_centre)
     inv_focal32 = np.float32(inv_focal)
@@ -1219,6 +1225,13 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 else:
                     for u in range(width):
                         window_sum[u] += max(line[r, u], 0)
+                # (row -1 is the ring's last row, still zero when r = 0)
+                now, before = r % ring, (r - 1) % ring
+                rr = np.int64(r)
+                for u in range(width):
+                    k = np.int64(line[r, u])
+                    prefix_k[now, u] = prefix_k[before, u] + k
+                    prefix_jk[now, u] = prefix_jk[before, u] + rr * k
         v = r - lag
         if v < 0:
             continue
@@ -1249,14 +1262,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 if n < 3:
                     continue
                 # run-relative rows, as the column code (bit for bit the same fit): the
-                # window's Σ k and Σ j·k summed (≤ 2·half + 1 rows), the row sums in
-                # closed form
-                sk = np.int64(0)
-                sjk = np.int64(0)
-                for j in range(lo, hi + 1):
-                    k = np.int64(line[j, u])
-                    sk += k
-                    sjk += np.int64(j) * k
+                # window's Σ k and Σ j·k from the prefix ring, the row sums in closed form
+                sk = prefix_k[hi % ring, u]
+                sjk = prefix_jk[hi % ring, u]
+                if lo > 0:
+                    sk -= prefix_k[(lo - 1) % ring, u]
+                    sjk -= prefix_jk[(lo - 1) % ring, u]
                 a = np.int64(lo - s)
                 b = np.int64(hi - s)
                 nn = np.int64(n)
