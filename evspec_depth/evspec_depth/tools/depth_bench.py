@@ -356,6 +356,7 @@ def main(argv=None):
     try:
         from evspec_depth.core.pipeline import DepthEstimator
         estimator = DepthEstimator(args.calib, depth_config(args))
+        estimator.warm_up()     # every kernel loaded, as depth_node does before its first scan
         scans = simulate(args.calib, args.scene, args.distance_m, args.frames + args.warmup,
                          args.seed)
         payload = bench_scans(estimator, scans, args.warmup, args.repeats)
