@@ -140,18 +140,8 @@ def block_hough_rows(tmap, phase_even, phase_odd, scan_start_us, line_period_us,
                 tv = tmap[v, u]
                 if not (tv == tv):
                     continue
-                a0 = tv - scan_start_us - phase_even[v, u]
-                a1 = tv - scan_start_us - phase_odd[v, u] - line_period_us
-                f0 = a0 * inv_period
-                f1 = a1 * inv_period
-                i0 = int((f0 - np.floor(f0)) * nbins)
-                i1 = int((f1 - np.floor(f1)) * nbins)
-                if i0 >= nbins:
-                    i0 = nbins - 1
-                if i1 >= nbins:
-                    i1 = nbins - 1
-                hist[b, i0] += 1.0
-                hist[b, i1] += 1.0
+                _vote(tv, phase_even[v, u], phase_odd[v, u], scan_start_us, line_period_us,
+                      inv_period, nbins, hist, b, 1.0)
                 s += tv
                 n += 1
             tsum[b] = s
