@@ -230,6 +230,43 @@ def test_fused_refine_and_finish_agrees_with_the_numpy_stages(calib, refine):
             assert np.percentile(err, 99) < 0.5 and np.median(err) < 0.06
 
 
+def _clipped_windows_per_row(line, half=5, jump=3):
+    """Count per row the decoded pixels whose ±half window leaves their run (numpy)."""
+    height = line.shape[0]
+    start = np.zeros_like(line)
+    for r in range(1, height):
+        same = (line[r] >= 0) & (line[r - 1] >= 0) & (np.abs(line[r] - line[r - 1]) <= jump)
+        start[r] = np.where(same, start[r - 1], r)
+    end = np.full_like(line, height - 1)
+    for r in range(height - 2, -1, -1):
+        end[r] = np.where(start[r + 1] == start[r], end[r + 1], r)
+    rows = np.arange(height)[:, None]
+    clipped = (line >= 0) & ((start > rows - half) | (end < rows + half))
+    return clipped.sum(axis=1)
+
+
+@pytest.mark.parametrize('hole_fraction', [0.001, 0.3])
+def test_fused_refine_fits_clipped_windows_as_the_staged_kernels(calib, hole_fraction):
+    """Clipped windows one by one (few per row: a plane) or vectorised (many: the canopy's
+    short runs) give the staged kernels' bits."""
+    from evspec_depth.core import _kernels_numba as kernels
+    fused = DepthEstimator(calib, DepthConfig(backend='numba', refine_half_window=5))
+    rng = np.random.default_rng(7)
+    rows = np.arange(480, dtype=np.float64)[:, None]
+    line = np.rint(40.0 + 1.13 * rows + np.linspace(0, 0.7, 640)[None, :]).astype(np.int32)
+    off = rng.random(line.shape) < 0.01
+    line[off] += rng.choice([-1, 1], off.sum())
+    line[rng.random(line.shape) < hole_fraction] = -1
+    dense = _clipped_windows_per_row(line) * kernels.CLIPPED_DENSE_DIVISOR > line.shape[1]
+    # (the top and bottom rows' windows all meet the image edge: dense on any scene)
+    assert dense.all() if hole_fraction > 0.1 else not dense[5:-5].any()
+    got_line, got_depth, _, _ = fused.refine_finish(line, 1)
+    fit = ln.refine_lines(line, 5, 3, 0.75, 'numba')
+    old_line, old_depth, _ = fused.finalize(line, fit, 1)
+    np.testing.assert_array_equal(got_line, old_line)
+    np.testing.assert_array_equal(got_depth, old_depth)
+
+
 def test_fused_support_filter_equals_the_staged_kernels_at_every_threshold(calib):
     """The pairwise support count of the fused kernel vs ``support_count`` (1–8 needed)."""
     fused = DepthEstimator(calib, DepthConfig(backend='numba', refine=False))

@@ -1142,6 +1142,75 @@ def _row_moments(line, off_mask, j, u, s):
     return w, w * r, w * r * r, w * k, w * r * k
 
 
+CLIPPED_DENSE_DIVISOR = 8
+"""A refine row with more than ``width / CLIPPED_DENSE_DIVISOR`` clipped windows fits them
+in vector loops over the whole row (:func:`_clipped_fits_dense`); fewer, one by one."""
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _clipped_fits_dense(line, run_start, v, half, below, fit_row, acc_k, acc_jk, rows_down,
+                        rows_up, alive):
+    """Fit every clipped window of row ``v`` into ``fit_row`` (NaN there on entry).
+
+    The scalar path's numbers in straight loops over the row (no branch per pixel):
+    the window's rows below ``v`` while the pixel's run goes on (``≤ below``) and above it
+    down to the run's start (``≥ v − half``) are summed as they are read, float64 holding
+    every integer exactly (lines and rows < 2^20, sums < 2^53), and the line fit of
+    :func:`_line_fit_at` is evaluated on those exact integers in its order — the same
+    float64 fit. Pixels already fitted (full windows), undecoded ones and windows of
+    fewer than 3 rows keep ``fit_row``. ``acc_*``, ``rows_*``, ``alive`` (W,) float64
+    scratch.
+    """
+    width = line.shape[1]
+    fv = np.float64(v)
+    starts = run_start[v]
+    for u in range(width):
+        k = np.float64(max(line[v, u], 0))
+        acc_k[u] = k
+        acc_jk[u] = fv * k
+        rows_down[u] = 0.0
+        rows_up[u] = 0.0
+        alive[u] = 1.0
+    for d in range(1, min(half, below - v) + 1):
+        j = v + d
+        fj = np.float64(j)
+        starts_j = run_start[j]
+        lines_j = line[j]
+        for u in range(width):
+            inside = alive[u] * (1.0 if starts_j[u] == starts[u] else 0.0)
+            alive[u] = inside
+            k = np.float64(max(lines_j[u], 0)) * inside
+            acc_k[u] += k
+            acc_jk[u] += fj * k
+            rows_down[u] += inside
+    for d in range(1, min(half, v) + 1):
+        j = v - d
+        fj = np.float64(j)
+        lines_j = line[j]
+        for u in range(width):
+            inside = 1.0 if j >= starts[u] else 0.0     # runs are contiguous
+            k = np.float64(max(lines_j[u], 0)) * inside
+            acc_k[u] += k
+            acc_jk[u] += fj * k
+            rows_up[u] += inside
+    for u in range(width):
+        f = fit_row[u]
+        s = np.float64(starts[u])
+        n = 1.0 + rows_up[u] + rows_down[u]
+        a = fv - rows_up[u] - s           # the window's rows, run-relative
+        b = fv + rows_down[u] - s
+        s1 = (a + b) * n * 0.5
+        s2 = (b * (b + 1.0) * (2.0 * b + 1.0) - (a - 1.0) * a * (2.0 * a - 1.0)) / 6.0
+        sk = acc_k[u]
+        sjk = acc_jk[u] - s * sk
+        den = n * s2 - s1 * s1
+        slope = (n * sjk - s1 * sk) / den if den > 0.0 else 0.0
+        inv_n = 1.0 / n
+        fit = sk * inv_n + slope * ((fv - s) - s1 * inv_n)
+        need = (line[v, u] >= 0) & (f != f) & (n >= 3.0)
+        fit_row[u] = fit if need else f
+
+
 @_jit
 def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_centre,
                   line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
@@ -1153,9 +1222,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     Rows are read top to bottom; row ``v`` is finished once row ``v + half`` is read. Per
     column a running sum of the integer lines over the last ``2·half + 1`` rows gives the
     fit of every full window (all rows in the pixel's run: the window mean, no slope);
-    clipped windows (run ends) fit a line from column prefix sums of the lines (a ring of
-    ``2·half + 2`` rows: two differences per window, the row moments in closed form, all
-    integers, so the same fit as summing the window). Pixels more than ``reject`` off their
+    clipped windows (run ends) fit a line through the window's integer moments (Σ k and
+    Σ j·k summed over its rows, the row sums in closed form: exact, so the same fit as the
+    column code) — one by one, or in a row with more than ``width / CLIPPED_DENSE_DIVISOR``
+    of them all at once (:func:`_clipped_fits_dense`). Pixels more than ``reject`` off their
     fit are listed in ``flagged``; afterwards every pixel whose window holds one is fitted
     again without them (the column code's second fit; windows without one keep their first
     fit, as there) — rare: isolated off-by-one decodes. Each row is done in short straight
@@ -1183,12 +1253,14 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     rejected = 0
     valid = 0
     lag = half if refine else 0
-    # column prefix sums of the lines (Σ k, Σ j·k over rows ≤ j; int64) for the rows a
-    # clipped window can reach, in a ring of 2·half + 2 rows: a window's moments are two
-    # differences, and its run-relative moments follow exactly (integers)
-    ring = 2 * half + 2
-    prefix_k = np.zeros((ring, width if refine else 0), np.int64)
-    prefix_jk = np.zeros((ring, width if refine else 0), np.int64)
+    # a dense row's clipped windows, all at once: Σ k, Σ j·k over the window's rows, the
+    # rows below / above the pixel in it, and whether the run still goes on downwards
+    span = width if refine else 0
+    acc_k = np.empty(span)
+    acc_jk = np.empty(span)
+    rows_down = np.empty(span)
+    rows_up = np.empty(span)
+    alive = np.empty(span)
     line_row = np.empty(width, np.float32)
     centre32 = np.float32(line_centre)
     inv_focal32 = np.float32(inv_focal)
@@ -1215,13 +1287,6 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 else:
                     for u in range(width):
                         window_sum[u] += max(line[r, u], 0)
-                # (row -1 is the ring's last row, still zero when r = 0)
-                now, before = r % ring, (r - 1) % ring
-                rr = np.int64(r)
-                for u in range(width):
-                    k = np.int64(line[r, u])
-                    prefix_k[now, u] = prefix_k[before, u] + k
-                    prefix_jk[now, u] = prefix_jk[before, u] + rr * k
         v = r - lag
         if v < 0:
             continue
@@ -1236,7 +1301,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 is_full = has & (s <= v - half) & bottom_ok & (run_start[below, u] == s)
                 fit_row[u] = window_sum[u] * inv_full if is_full else np.nan
                 todo += np.int32(has & ~is_full)
-            # 2. clipped windows (run ends; scalar, few)
+            # 2. clipped windows (run ends): a row with many (the canopy's short runs) fits
+            # them all in straight vector loops, the others one by one
+            if todo * CLIPPED_DENSE_DIVISOR > width:
+                _clipped_fits_dense(line, run_start, v, half, below, fit_row, acc_k, acc_jk,
+                                    rows_down, rows_up, alive)
+                todo = 0
             for u in range(width if todo else 0):
                 if line[v, u] < 0 or fit_row[u] == fit_row[u]:
                     continue
@@ -1252,12 +1322,14 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 if n < 3:
                     continue
                 # run-relative rows, as the column code (bit for bit the same fit): the
-                # window's Σ k and Σ j·k from the prefix ring, the row sums in closed form
-                sk = prefix_k[hi % ring, u]
-                sjk = prefix_jk[hi % ring, u]
-                if lo > 0:
-                    sk -= prefix_k[(lo - 1) % ring, u]
-                    sjk -= prefix_jk[(lo - 1) % ring, u]
+                # window's Σ k and Σ j·k summed (≤ 2·half + 1 rows), the row sums in
+                # closed form
+                sk = np.int64(0)
+                sjk = np.int64(0)
+                for j in range(lo, hi + 1):
+                    k = np.int64(line[j, u])
+                    sk += k
+                    sjk += np.int64(j) * k
                 a = np.int64(lo - s)
                 b = np.int64(hi - s)
                 nn = np.int64(n)
