@@ -247,8 +247,11 @@ def _clipped_windows_per_row(line, half=5, jump=3):
 
 @pytest.mark.parametrize('hole_fraction', [0.001, 0.3])
 def test_fused_refine_fits_clipped_windows_as_the_staged_kernels(calib, hole_fraction):
-    """Clipped windows one by one (few per row: a plane) or vectorised (many: the canopy's
-    short runs) give the staged kernels' bits."""
+    """Clipped refine windows, one by one or vectorised, give the staged kernels' bits.
+
+    Few per row (a plane) take the scalar path, many (the canopy's short runs) the
+    vector loops.
+    """
     from evspec_depth.core import _kernels_numba as kernels
     fused = DepthEstimator(calib, DepthConfig(backend='numba', refine_half_window=5))
     rng = np.random.default_rng(7)
