@@ -17,7 +17,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
-from evspec_driver.core.memory import retain_freed_memory
+from evspec_driver.core.memory import freeze_startup_objects, retain_freed_memory
 
 
 def declare_int(node, name, default, lo, hi, description, read_only=False, step=1):
@@ -169,6 +169,8 @@ def run_node(node_factory, args=None, program=None):
         except (ValueError, OSError) as error:
             print(f'{program or "node"}: {error}', file=sys.stderr)
             return 2
+        # start-up's objects out of the collector's full passes (no 100 ms stall mid-scan)
+        freeze_startup_objects()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -46,3 +46,29 @@ def test_freed_buffers_are_reused_instead_of_faulted_in_again():
     pages = 20 * 2 * (4 << 20) // 4096
     assert default_faults > pages // 4       # glibc's defaults: fresh pages every time
     assert faults < pages // 50              # kept: the same pages again
+
+
+FREEZE_PROBE = '''
+import gc
+from evspec_driver.core.memory import freeze_startup_objects
+startup = [[i] for i in range(50_000)]               # what a node's start-up leaves
+frozen = freeze_startup_objects()
+assert frozen >= 50_000 and gc.get_freeze_count() == frozen
+tracked_now = len(gc.get_objects())                  # the frozen ones are not walked
+class Cycle:
+    pass
+a, b = Cycle(), Cycle()
+a.other, b.other = b, a
+del a, b
+collected = gc.collect()                             # new garbage is still collected
+print(frozen, tracked_now, collected)
+'''
+
+
+def test_freeze_startup_objects_takes_them_out_of_full_collections():
+    out = subprocess.run([sys.executable, '-c', FREEZE_PROBE], capture_output=True,
+                         text=True, timeout=60, check=True)
+    frozen, tracked_now, collected = (int(v) for v in out.stdout.split())
+    assert frozen >= 50_000
+    assert tracked_now < 50_000      # a full collection walks only what came later
+    assert collected >= 2            # the cycle made after the freeze

@@ -248,6 +248,7 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                 Parameter('packet_time_us', value=int(packet_time_us))])
         depth = DepthNode(context=context, parameter_overrides=node_overrides(config))
         client = Node('depth_bench_client', context=context)
+        memory.freeze_startup_objects()     # as run_node does once the node is built
         nodes = [n for n in (driver, depth) if n is not None]
         latencies = []
 
@@ -359,6 +360,7 @@ def main(argv=None):
         estimator.warm_up()     # every kernel loaded, as depth_node does before its first scan
         scans = simulate(args.calib, args.scene, args.distance_m, args.frames + args.warmup,
                          args.seed)
+        memory.freeze_startup_objects()     # as run_node does once the node is built
         payload = bench_scans(estimator, scans, args.warmup, args.repeats)
         payload.update(scene=args.scene, distance_m=args.distance_m,
                        backend=estimator.backend, retained_freed_memory=retained,

@@ -15,10 +15,18 @@ Process-wide and glibc-only: the nodes' ``main`` (``ros_utils.run_node``) and th
 benchmark / offline tools call it; library users may too. Elsewhere it does nothing, and
 so it does with ``EVSPEC_DEFAULT_MALLOC=1`` in the environment (to measure the
 difference: ``depth_bench --default-malloc`` sets it for itself and its driver process).
+
+:func:`freeze_startup_objects` is the garbage collector's counterpart: a node's start-up
+(rclpy, numpy, numba's compiled kernels, the calibration) leaves ≈ 200 k objects that
+every full collection walks — 56–135 ms pauses in the middle of a scan, a few times a
+minute (``depth_bench --scene canopy``: p95 87 ms against a 26 ms median). Frozen once the
+node is built, they are never walked again; later collections see only new objects
+(≤ 0.2 ms).
 """
 
 import ctypes
 import ctypes.util
+import gc
 import os
 
 M_TRIM_THRESHOLD = -1
@@ -56,3 +64,17 @@ def _set_thresholds():
     mallopt.restype = ctypes.c_int
     return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and \
         bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES))
+
+
+def freeze_startup_objects():
+    """Collect once, then move every object alive to the collector's permanent generation.
+
+    Call it when start-up is over (the node built, its kernels loaded): the cyclic
+    collector then never walks those objects again, so no full collection stalls a scan
+    for the ~100 ms it takes to walk them. Objects created later are collected as usual;
+    the frozen ones stay (they live as long as the process anyway). Returns how many
+    objects are frozen (``gc.get_freeze_count()``).
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
