@@ -191,8 +191,9 @@ class BagPlayer(Node):
 
     def start(self):
         """Start playback in a background thread."""
-        self._thread = threading.Thread(target=self._play, name='bag_player', daemon=True)
-        self._thread.start()
+        thread = threading.Thread(target=self._play, name='bag_player', daemon=True)
+        thread.start()
+        self._thread = thread       # published started: stop() from another thread joins it
         return self
 
     def stop(self, timeout_s=2.0):

@@ -130,3 +130,23 @@ def test_diagnostics_report_rates_and_drops(ros):
     for key in ('event_rate_ev_s', 'packet_rate_hz', 'dropped_packets', 'backlog_packets',
                 'source_status', 'sensor_time_us'):
         assert key in values
+
+
+def test_sim_source_closed_while_its_thread_starts_stops_cleanly(monkeypatch):
+    """A node torn down as its producer starts the rig thread: no join of an unstarted one."""
+    import threading
+
+    from evspec_driver.core.calibration import load_calibration
+    from evspec_driver.core.sim_source import SimSource
+    source = SimSource(load_calibration('portable'), scene='plane', distance_m=0.6)
+    real_start = threading.Thread.start
+
+    def start_after_close(thread):
+        source.close()          # the teardown lands between the thread's creation and start
+        real_start(thread)
+
+    monkeypatch.setattr(threading.Thread, 'start', start_after_close)
+    assert list(source.items()) == []       # stopped: nothing streamed
+    monkeypatch.undo()
+    source.close()
+    assert source._thread is not None and not source._thread.is_alive()

@@ -78,9 +78,12 @@ class SimSource:
     def items(self):
         """Yield ``(pace_us, EventChunk)`` forever (until :meth:`close`)."""
         if self._thread is None:
-            self._thread = threading.Thread(target=self._simulate, name='virtual_rig',
-                                            daemon=True)
-            self._thread.start()
+            # published only once started: a close() racing this start (the node torn
+            # down as its producer thread begins) joins a started thread or none — one
+            # that starts after the close sees the stop flag and ends at once
+            thread = threading.Thread(target=self._simulate, name='virtual_rig', daemon=True)
+            thread.start()
+            self._thread = thread
         start_us = None
         while not self._stop.is_set():
             try:
