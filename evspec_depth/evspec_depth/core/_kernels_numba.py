@@ -132,8 +132,7 @@ def block_hough_rows(tmap, phase_even, phase_odd, scan_start_us, line_period_us,
             # one block's votes of the row: its time sum and count kept in registers
             # (the same additions in the same order as one pixel at a time)
             b = brow + bx
-            first = bx * block
-            first = (first + row_step - 1) // row_step * row_step
+            first = (bx * block + row_step - 1) // row_step * row_step   # a voting column
             s = tsum[b]
             n = tcount[b]
             for u in range(first, min((bx + 1) * block, width), row_step):
@@ -682,10 +681,10 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
 def _line_fit_at(n, s1, s2, sk, sjk, i):
     """Value at ``i`` of the least-squares line through the window's integer moments.
 
-    ``n`` points, ``s1 = Σ j``, ``s2 = Σ j²``, ``sk = Σ k``, ``sjk = Σ j·k`` (int64, exact:
-    rows and lines are small integers); the slope ``(n·Σjk − Σj·Σk) / (n·Σj² − (Σj)²)``
-    (0 when the window has one row) — the textbook centred fit in one pass over the
-    window instead of two, with the same value up to rounding.
+    ``n`` points, ``s1 = Σ j``, ``s2 = Σ j²``, ``sk = Σ k``, ``sjk = Σ j·k`` (int64, or
+    float64 holding the integers exactly: rows and lines are small integers); the slope
+    ``(n·Σjk − Σj·Σk) / (n·Σj² − (Σj)²)`` (0 when the window has one row) — the textbook
+    centred fit in one pass over the window instead of two, the same value up to rounding.
     """
     den = n * s2 - s1 * s1
     slope = np.float64(n * sjk - s1 * sk) / np.float64(den) if den > 0 else 0.0
@@ -1155,11 +1154,10 @@ def _clipped_fits_dense(line, run_start, v, half, below, fit_row, acc_k, acc_jk,
     The scalar path's numbers in straight loops over the row (no branch per pixel):
     the window's rows below ``v`` while the pixel's run goes on (``≤ below``) and above it
     down to the run's start (``≥ v − half``) are summed as they are read, float64 holding
-    every integer exactly (lines and rows < 2^20, sums < 2^53), and the line fit of
-    :func:`_line_fit_at` is evaluated on those exact integers in its order — the same
-    float64 fit. Pixels already fitted (full windows), undecoded ones and windows of
-    fewer than 3 rows keep ``fit_row``. ``acc_*``, ``rows_*``, ``alive`` (W,) float64
-    scratch.
+    every integer exactly (lines and rows < 2^20, sums < 2^53), and :func:`_line_fit_at`
+    fits those exact integers (as float64: the same operations, the same fit). Pixels
+    already fitted (full windows), undecoded ones and windows of fewer than 3 rows keep
+    ``fit_row``. ``acc_*``, ``rows_*``, ``alive``: (W,) float64 scratch.
     """
     width = line.shape[1]
     fv = np.float64(v)
@@ -1202,11 +1200,7 @@ def _clipped_fits_dense(line, run_start, v, half, below, fit_row, acc_k, acc_jk,
         s1 = (a + b) * n * 0.5
         s2 = (b * (b + 1.0) * (2.0 * b + 1.0) - (a - 1.0) * a * (2.0 * a - 1.0)) / 6.0
         sk = acc_k[u]
-        sjk = acc_jk[u] - s * sk
-        den = n * s2 - s1 * s1
-        slope = (n * sjk - s1 * sk) / den if den > 0.0 else 0.0
-        inv_n = 1.0 / n
-        fit = sk * inv_n + slope * ((fv - s) - s1 * inv_n)
+        fit = _line_fit_at(n, s1, s2, sk, acc_jk[u] - s * sk, fv - s)
         need = (line[v, u] >= 0) & (f != f) & (n >= 3.0)
         fit_row[u] = fit if need else f
 
@@ -1776,6 +1770,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     rounded_counts = np.zeros(COUNTED_SPAN, np.int32)
     for v in range(height):
         opened = width
+        todo = width        # pixels visited: the row, or a dense row's listed candidates
         if gated:
             opened = 0
             for u in range(width):
@@ -1800,7 +1795,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                 todo += np.int32(candidate[u] & (gate[v, u] if gated else np.uint8(1)))
             if todo == 0:
                 continue
-        for i in range(todo if dense else width):
+        for i in range(todo):
             u = visit[i] if dense else i
             if gated and gate[v, u] == 0:
                 continue
