@@ -157,6 +157,45 @@ def test_fused_layer_bins_equal_histogram_then_second_layer():
             assert (got >= 0).any()
 
 
+def test_layer_bins_shortcut_on_narrow_blocks_equals_the_histogram():
+    """Blocks spanning 1–5 adjacent bins (edge bins, inf, empty) give numpy's layer bins.
+
+    The kernel skips the histogram of a block whose nearest and farthest depths lie
+    within three bins; this draws such blocks and wider ones side by side.
+    """
+    from evspec_depth.core.backend import numba_kernels
+    rng = np.random.default_rng(11)
+    block, nby, nbx = 16, 6, 8
+    nbins = lf.INVERSE_DEPTH_BINS
+    depth = np.full((nby * block, nbx * block), np.nan, np.float32)
+    spans = []
+    for by in range(nby):
+        for bx in range(nbx):
+            span = int(rng.integers(0, 6))          # 0: an empty block
+            spans.append(span)
+            if span == 0:
+                continue
+            first = int(rng.choice([0, nbins - span, int(rng.integers(0, nbins - span))]))
+            bins = first + rng.integers(0, span, (block, block))
+            bins[0, 0], bins[-2, -2] = first, first + span - 1     # both ends sampled
+            z = 1.0 / ((bins + rng.uniform(0.05, 0.95, bins.shape)) * lf.INVERSE_DEPTH_BIN)
+            z[bins == nbins - 1] = 0.15                 # beyond the last bin's edge
+            z[(bins == 0) & (rng.random(bins.shape) < 0.5)] = np.inf
+            depth[by * block:(by + 1) * block, bx * block:(bx + 1) * block] = z
+    spans = np.array(spans)
+    assert ((spans > 0) & (spans <= 3)).any() and (spans >= 4).any()
+    for nearer in (True, False):
+        for min_votes in (1, 2, 5, 20):
+            want = lf.second_layer(lf.depth_histogram(depth, block, nbx, nby, backend='numpy'),
+                                   min_votes, nearer, backend='numpy')
+            got = np.empty(nby * nbx, np.int32)
+            numba_kernels().layer_bins(depth, block, nbx, nby, lf.LAYER_STEP,
+                                       lf.INVERSE_DEPTH_BIN, nbins, float(min_votes),
+                                       nearer, got)
+            np.testing.assert_array_equal(got, want)
+            assert (want[spans >= 4] >= 0).any()        # the wide blocks find layers
+
+
 def test_decode_gate_flags_do_not_change_the_envelope(calib):
     """The decode's envelope-gate flags only skip pixels the exact gate refuses."""
     from evspec_depth.core.backend import numba_kernels

@@ -296,8 +296,8 @@ def decode_lines(tmap, latency, inverse_reflectance, law_offset, law_coeff, phas
 def depth_histogram(depth, block, nbx, step, inv_bin, nbins, hist):
     """Per-block histogram of inverse depth on every ``step``-th row and column.
 
-    Bin ``int((1/z) / inv_bin)`` (clipped to ``nbins − 1``); ``hist`` (blocks, nbins) int32
-    is overwritten.
+    Bin ``int((1/z) / inv_bin)`` (clipped to ``nbins − 1``) of the finite depths > 0, as
+    the numpy path; ``hist`` (blocks, nbins) int32 is overwritten.
     """
     height, width = depth.shape
     hist[:, :] = 0
@@ -305,7 +305,7 @@ def depth_histogram(depth, block, nbx, step, inv_bin, nbins, hist):
         brow = (v // block) * nbx
         for u in range(0, width, step):
             z = depth[v, u]
-            if z > 0.0:
+            if z > 0.0 and z < np.inf:
                 b = int((1.0 / z) / inv_bin)
                 if b >= nbins:
                     b = nbins - 1
@@ -2080,7 +2080,10 @@ def layer_bins(depth, block, nbx, nby, step, inv_bin, nbins, min_votes, nearer, 
     """:func:`depth_histogram` then :func:`second_layer`, one block at a time.
 
     The block's histogram lives in one small buffer (L1) instead of a (blocks, bins)
-    array written and read back; the same bins, the same ``out`` (blocks,) int32.
+    array written and read back; the same bins, the same ``out`` (blocks,) int32. A
+    block whose nearest and farthest depths lie within three bins has no second layer
+    (the dominant bin ± 2 masks every bin with votes) and skips its histogram: on a
+    smooth surface most blocks (the plane's layer stage 0.34 → 0.13 ms).
     """
     height, width = depth.shape
     hist = np.zeros(nbins, np.int32)
@@ -2092,10 +2095,28 @@ def layer_bins(depth, block, nbx, nby, step, inv_bin, nbins, min_votes, nearer, 
             # the rows / columns of the full-image grid (multiples of step) in the block
             vs = v0 + (-v0) % step
             us = u0 + (-u0) % step
+            # the bins its depths span, from the nearest and farthest depth alone (the
+            # bin falls as the depth grows): within three bins the dominant bin ± 2
+            # masks every bin that holds a vote, so there is no second layer
+            z_near = np.inf
+            z_far = 0.0
+            for v in range(vs, min(v0 + block, height), step):
+                for u in range(us, min(u0 + block, width), step):
+                    z = np.float64(depth[v, u])
+                    if z > 0.0 and z < np.inf:
+                        z_near = min(z_near, z)
+                        z_far = max(z_far, z)
+            if z_far == 0.0:
+                out[by * nbx + bx] = _second_layer_bin(hist, min_votes, nearer, smooth)
+                continue
+            if min_votes > 0 and (min(int((1.0 / z_near) / inv_bin), nbins - 1)
+                                  - min(int((1.0 / z_far) / inv_bin), nbins - 1) <= 2):
+                out[by * nbx + bx] = -1
+                continue
             for v in range(vs, min(v0 + block, height), step):
                 for u in range(us, min(u0 + block, width), step):
                     z = depth[v, u]
-                    if z > 0.0:
+                    if z > 0.0 and z < np.inf:
                         b = int((1.0 / z) / inv_bin)
                         if b >= nbins:
                             b = nbins - 1
