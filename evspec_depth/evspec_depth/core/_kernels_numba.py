@@ -2297,6 +2297,18 @@ def _unwrap_block(value_mod, fixed_d2, tmean, pe, po, ray_a, ray_b, rx, ry, cx, 
     return latency
 
 
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _sort_in_place(values, n):
+    """Sort ``values[:n]`` (finite) ascending in place: insertion sort, no allocation."""
+    for i in range(1, n):
+        x = values[i]
+        j = i - 1
+        while j >= 0 and values[j] > x:
+            values[j + 1] = values[j]
+            j -= 1
+        values[j + 1] = x
+
+
 @_jit
 def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, ray_b, ray_x,
                    ray_y, centre, scan_start_us, line_period_us, lines, line_centre,
@@ -2371,8 +2383,8 @@ def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, r
                     n += 1
         if n == 0:
             continue
-        sorted_values = np.sort(window[:n])
-        ref = 0.5 * (sorted_values[(n - 1) // 2] + sorted_values[n // 2])
+        _sort_in_place(window, n)          # np.sort's copy: ≈ 0.5 µs per block
+        ref = 0.5 * (window[(n - 1) // 2] + window[n // 2])
         best = np.inf
         pick = np.nan
         for cand in (a, c, a + period, c + period):
