@@ -297,17 +297,12 @@ def test_rows_are_voted_as_they_complete_and_late_events_keep_them_exact(
         calib, plane_frames):
     """Check rows are voted during the scan and late events there keep the votes exact.
 
-    A row past its last possible line is voted before the close — the rows that could see
-    lines past the scan's last one once that line has passed, so every row is voted in the
-    blanking gap; a pixel firing after its row was voted (a first time, or an earlier one)
-    updates the votes on the spot.
+    A row past its last possible line is voted before the close; a pixel firing after its
+    row was voted (a first time, or an earlier one) updates the votes on the spot.
     """
     est, events, origin = _first_plane_scan(calib, plane_frames)
-    g = est.geometry
-    complete = est.row_complete_us
-    assert np.all(np.isfinite(complete)) and np.all(np.diff(complete) >= 0)
-    assert complete[0] < complete[-1] <= g.line_start_us[-1] + g.line_period_us + 1000.0
-    assert complete[-1] < g.frame_period_us            # before the next scan's trigger
+    done = np.isfinite(est.row_complete_us)
+    assert 0 < done.sum() < done.size and np.all(np.diff(est.row_complete_us[done]) >= 0)
     # 1 ms packets in time order, then late events in the first rows (voted by then):
     # one at a pixel without a time yet, one lowering a pixel's time
     t_rel = events['t'] - events['t'][0]

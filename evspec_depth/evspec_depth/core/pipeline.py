@@ -262,11 +262,8 @@ class DepthEstimator:
         """Per row, when its events are in [µs after the origin] (H,), non-decreasing.
 
         The last line any depth in ``[min_depth_m, max_depth_m]`` can show the row, its pass
-        and the latency margin; for a row whose last line would be past the scan, the end of
-        the scan's last line and the margin (no later line lights it: the portable rig's
-        bottom 66 rows, voted in the blanking gap instead of at the close); ``inf`` (voted at
-        the close) for rows whose last line is unknown, and for every row when the line is
-        not monotone in depth.
+        and the latency margin; ``inf`` (voted at the close) for rows whose last line is
+        past the scan or unknown, and for every row when the line is not monotone in depth.
         """
         g = self.geometry
         c = self.config
@@ -283,9 +280,6 @@ class DepthEstimator:
         k = np.maximum(nxt[ok], 0).astype(np.int64)
         phase = np.maximum(g.phase_even_us.max(axis=1), g.phase_odd_us.max(axis=1))[ok]
         out[ok] = g.line_start_us[k] + phase + self.ROW_LATENCY_MARGIN_US
-        past = np.isfinite(nxt) & (nxt > g.lines - 1)
-        out[past] = (g.line_start_us[-1] + g.line_period_us
-                     + self.ROW_LATENCY_MARGIN_US)
         return np.maximum.accumulate(out)
 
     def _buffers(self):
