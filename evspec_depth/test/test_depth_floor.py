@@ -106,3 +106,30 @@ def test_the_floor_is_a_depth_config_switch(calib, plane_frames):
     assert on.stats['floor_moved'] > 0
     with pytest.raises(DepthConfigError, match='pixel_floor_tolerance_us'):
         DepthConfig(pixel_floor_tolerance_us=-1.0).validated()
+
+
+@pytest.mark.parametrize('power', [1.0, 0.5])
+def test_the_decodes_floor_screen_gives_the_floors_own_result(calib, plane_frames, power,
+                                                              monkeypatch):
+    """The floor screened in the decode's rows (numba) moves the pixels its own screen does.
+
+    The floor moves pixels of this scan at full power and more at half power (the floor
+    3 µs higher); the depth, lines and stats are the same with the screen made by the
+    decode or by the floor kernel.
+    """
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    f = frames[1]
+    origin = int(f.triggers['t'][0])
+    est = DepthEstimator(calib, DepthConfig(backend='numba'))
+    out = {}
+    for fused in (True, False):
+        monkeypatch.setattr(DepthEstimator, 'fuse_floor_screen', fused)
+        out[fused] = est.depth_from_events(f.events, origin, power=power)
+    a, b = out[True], out[False]
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.line_integer, b.line_integer)
+    assert a.stats == b.stats
+    assert a.stats['floor_moved'] > (200 if power < 1.0 else 50)

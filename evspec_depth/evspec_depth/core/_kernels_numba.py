@@ -530,12 +530,37 @@ def _floor_line(t, k, z, pe, po, line_start, n2, dc, centre_norm2, law_offset, l
     return new, zn, shift
 
 
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _floor_screen_row(line_row, depth_row, time_row, even_row, odd_row, norm_row, dot_row, s0,
+                      period, two, cn2, inv_rmax32, off32, c1, c2, c3, limit32, one, zero,
+                      flags):
+    """Screen one row for the latency floor (float32) into ``flags`` (W,) uint8; count them.
+
+    Every argument but the rows is float32 (a float64 constant would halve the lanes).
+    """
+    f32 = np.float32
+    count = 0
+    for u in range(line_row.size):
+        k = line_row[u]
+        z = depth_row[u]
+        # the parity select on the integer: on a float compare LLVM keeps the two
+        # loads as branches and the loop scalar (5x slower)
+        passes = s0 + f32(k) * period + (odd_row[u] if k & 1 else even_row[u])
+        implied = time_row[u] - passes
+        x = (z * z * norm_row[u] - two * z * dot_row[u] + cn2) * inv_rmax32
+        floor = off32 + x * (c1 + x * (c2 + x * c3))
+        screened = (f32(k) >= one) & (z > zero) & (implied < floor - limit32)
+        flags[u] = np.uint8(screened)
+        count += np.int32(screened)
+    return count
+
+
 @_jit
 def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_start,
                           scan_start_us, line_period_us, ray_a, ray_b, line_centre,
                           line_focal, alpha, beta, ray_norm2, ray_dot_centre, centre_norm2,
                           law_offset, law_coeffs, reflectance_max, tolerance_us, gate,
-                          flags):
+                          flags, screened_flags, screened_rows):
     """:func:`.lines.enforce_latency_floor` in place; returns how many pixels moved.
 
     Per row a branch-free float32 screen (uniform line starts ``scan_start_us + k ·
@@ -544,8 +569,11 @@ def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_
     ``FLOOR_SCREEN_MARGIN_US`` of the floor; the flagged ones take the exact float64 test
     of the numpy path and move a line earlier while they fail it (depth of the new line
     in float32, as :func:`decode_lines_split`). ``gate`` (H, W) uint8 (size 0: none):
-    set to 1 where a pixel moved. ``flags`` (W,) uint8 scratch.
+    set to 1 where a pixel moved. ``flags`` (W,) uint8 scratch. ``screened_flags`` (H, W)
+    uint8 and ``screened_rows`` (H,) int32 (size 0: none): this screen, made already by
+    the decode (``floor_flags`` of :func:`decode_lines_split`), used instead.
     """
+    presorted = screened_flags.size > 0
     height, width = line.shape
     f32 = np.float32
     centre32 = f32(line_centre)
@@ -568,24 +596,17 @@ def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_
     one = f32(1.0)
     zero = f32(0.0)
     for v in range(height):
-        count = 0
-        line_row, depth_row, time_row = line[v], depth[v], tmap[v]
-        even_row, odd_row = phase_even[v], phase_odd[v]
-        norm_row, dot_row = ray_norm2[v], ray_dot_centre[v]
-        for u in range(width):
-            k = line_row[u]
-            z = depth_row[u]
-            # the parity select on the integer: on a float compare LLVM keeps the two
-            # loads as branches and the loop scalar (5x slower)
-            passes = s0 + f32(k) * period + (odd_row[u] if k & 1 else even_row[u])
-            implied = time_row[u] - passes
-            x = (z * z * norm_row[u] - two * z * dot_row[u] + cn2) * inv_rmax32
-            floor = off32 + x * (c1 + x * (c2 + x * c3))
-            screened = (f32(k) >= one) & (z > zero) & (implied < floor - limit32)
-            flags[u] = np.uint8(screened)
-            count += np.int32(screened)
+        if presorted:
+            count = screened_rows[v]
+            row_flags = screened_flags[v]
+        else:
+            count = _floor_screen_row(line[v], depth[v], tmap[v], phase_even[v],
+                                      phase_odd[v], ray_norm2[v], ray_dot_centre[v], s0,
+                                      period, two, cn2, inv_rmax32, off32, c1, c2, c3,
+                                      limit32, one, zero, flags)
+            row_flags = flags
         for u in range(width if count else 0):
-            if flags[u] == 0:
+            if row_flags[u] == 0:
                 continue
             k = line[v, u]
             new, zn, shift = _floor_line(
@@ -1016,7 +1037,8 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                        phase_even, phase_odd, scan_start_us, line_period_us, lines,
                        line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_norm2,
                        ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
-                       out_depth, line_start, gate_offset, cos_min, out_gate):
+                       out_depth, line_start, gate_offset, cos_min, out_gate, floor_law,
+                       floor_flags, floor_rows):
     """:func:`decode_lines` in two vectorisable float32 loops per row.
 
     The arithmetic of :func:`decode_lines` in float32 (twice the AVX2 lanes of float64:
@@ -1034,10 +1056,22 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
     :func:`envelope_lines`, with ``gate_offset`` = the law offset; from this pass's
     residual, conservative by ``GATE_MARGIN_US``), 1 where it may pass — the envelope
     then skips the zeros unread.
+
+    ``floor_flags`` (H, W) uint8 (size 0: skipped; only with ``out_gate``): the latency
+    floor's screen of :func:`enforce_latency_floor` on this pass's lines and depths — the
+    same float32 arithmetic on the same values, while the row is in cache — with its
+    count per row in ``floor_rows`` (H,) int32; ``floor_law`` (6,): ``(offset, c1, c2,
+    c3, 1 / reflectance_max, tolerance − FLOOR_SCREEN_MARGIN_US)``. The floor then skips
+    its own screen.
     """
     height, width = tmap.shape
     f32 = np.float32
     correct = inverse_reflectance.size > 0
+    screen = floor_flags.size > 0 and out_gate.size > 0
+    law = np.zeros(6, np.float32)
+    for i in range(min(floor_law.size, 6) if screen else 0):
+        law[i] = floor_law[i]
+    f_off, f_c1, f_c2, f_c3, f_rmax, f_limit = law[0], law[1], law[2], law[3], law[4], law[5]
     period = f32(line_period_us)
     inv_period = f32(1.0 / line_period_us)
     inv_focal = f32(1.0 / line_focal)
@@ -1097,6 +1131,12 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
             ep = en + period + ((po - pe) if odd else (pe - po))
             out_gate[v, u] = 1 if (ok and k >= one and en > -margin
                                    and ep * c_min <= en + margin) else 0
+        if screen:
+            # the floor's screen (enforce_latency_floor) on the pixels just written
+            floor_rows[v] = _floor_screen_row(
+                out_line[v], out_depth[v], tmap[v], phase_even[v], phase_odd[v],
+                ray_norm2[v], ray_dot_centre[v], s0, period, two, c2, f_rmax, f_off, f_c1,
+                f_c2, f_c3, f_limit, one, zero, floor_flags[v])
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')

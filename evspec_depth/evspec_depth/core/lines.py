@@ -162,7 +162,7 @@ def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, back
 
 
 def enforce_latency_floor(tmap, line, resid, depth, geometry, prior, tolerance_us,
-                          gate=None, backend=None):
+                          gate=None, backend=None, screened=None):
     """Move pixels decoded a pass too late back to the latest line their time allows.
 
     A pixel's implied latency at its line ``k`` is ``t − pass(k)``; no surface fires
@@ -177,6 +177,8 @@ def enforce_latency_floor(tmap, line, resid, depth, geometry, prior, tolerance_u
     so 2 µs is 3 σ). ``line`` (int32), ``resid`` [µs] and ``depth`` [m] (float32, NaN
     none) are updated in place; a line without a positive depth is not taken. ``gate``
     (uint8, optional): set to 1 where a pixel moved (the envelope then examines it).
+    ``screened`` (numba path, optional): ``(flags (H, W) uint8, counts (H,) int32)``, the
+    kernel's float32 screen already made by the decode (``decode_lines_split``).
     Returns how many pixels moved.
     """
     g = geometry
@@ -188,7 +190,9 @@ def enforce_latency_floor(tmap, line, resid, depth, geometry, prior, tolerance_u
             g.line_focal, g.coef_alpha, g.coef_beta, g.ray_norm2, g.ray_dot_centre,
             g.centre_norm2, float(prior.offset_us), coeffs, float(prior.reflectance_max),
             float(tolerance_us), gate if gate is not None else np.zeros((0, 0), np.uint8),
-            np.empty(g.width, np.uint8)))
+            np.empty(g.width, np.uint8),
+            *(screened if screened is not None else (np.zeros((0, 0), np.uint8),
+                                                     np.zeros(0, np.int32)))))
     v, u = np.nonzero((line >= 1) & (depth > 0))
     return _floor_numpy(tmap, line, resid, depth, g, prior, tolerance_us, gate, v, u)
 

@@ -31,6 +31,8 @@ from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map, ke
 
 
 _NO_GATE = np.zeros((0, 0), np.uint8)
+_NO_ROWS = np.zeros(0, np.int32)
+_NO_LAW = np.zeros(0)
 
 
 class DepthConfigError(ValueError):
@@ -299,6 +301,8 @@ class DepthEstimator:
                 'support_row': np.empty(width, np.int32),
                 'support': np.empty((height, width), np.uint8),
                 'gate': np.empty((height, width), np.uint8),
+                'floor_flags': np.empty((height, width), np.uint8),
+                'floor_rows': np.empty(height, np.int32),
             }
         return self._scratch
 
@@ -470,6 +474,7 @@ class DepthEstimator:
         ms['latency'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         self._gate_valid = False
+        self._floor_screened = False
         if fast:
             line_int, resid, depth0 = self._decode(tmap, field_, prior)
         else:
@@ -547,6 +552,13 @@ class DepthEstimator:
                                    prior, self.backend)
         b = self._buffers()
         line_int = np.empty(g.shape, np.int32)
+        screen = self._floor_screen_wanted(prior)
+        law = _NO_LAW
+        if screen:
+            coeffs = (tuple(prior.coeffs) + (0.0, 0.0, 0.0))[:3]
+            law = np.array((prior.offset_us,) + coeffs + (
+                1.0 / prior.reflectance_max,
+                self.config.pixel_floor_tolerance_us - numba_kernels().FLOOR_SCREEN_MARGIN_US))
         numba_kernels().decode_lines_split(
             tmap, field_.pixel_us,
             field_.inverse_reflectance if correct else np.zeros((0, 0), np.float32),
@@ -556,8 +568,10 @@ class DepthEstimator:
             int(g.lines), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
             g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, b['row_latency'],
             line_int, b['resid'], b['depth0'], g.line_start_us, float(prior.offset_us),
-            float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE)
+            float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE, law,
+            b['floor_flags'] if screen else _NO_GATE, b['floor_rows'] if screen else _NO_ROWS)
         self._gate_valid = self._gate_wanted()
+        self._floor_screened = screen
         return line_int, b['resid'], b['depth0']
 
     def _floor_on(self, prior):
@@ -568,9 +582,21 @@ class DepthEstimator:
         c = self.config
         if not self._floor_on(prior):
             return 0
-        gate = self._buffers()['gate'] if self._gate_valid else None
+        b = self._buffers()
+        gate = b['gate'] if self._gate_valid else None
+        screened = (b['floor_flags'], b['floor_rows']) if self._floor_screened else None
+        self._floor_screened = False
         return ln.enforce_latency_floor(tmap, line_int, resid, depth0, self.geometry, prior,
-                                        c.pixel_floor_tolerance_us, gate, self.backend)
+                                        c.pixel_floor_tolerance_us, gate, self.backend,
+                                        screened)
+
+    fuse_floor_screen = True
+    """Let the decode make the latency floor's screen while each row is in cache (False:
+    the floor screens the rows itself; the same result, tests compare both)."""
+
+    def _floor_screen_wanted(self, prior):
+        return bool(self.fuse_floor_screen and self._floor_on(prior) and self._gate_wanted()
+                    and len(prior.coeffs) <= 3)
 
     use_envelope_gate = True
     """Let the decode flag the pixels the envelope can skip (False: the envelope tests all;
