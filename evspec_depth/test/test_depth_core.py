@@ -381,3 +381,44 @@ def test_one_event_scans_and_packets_compile_nothing_after_the_warm_up():
     versions = len(k.time_map.signatures)
     assert robust.time_map(one, 0).used == 1 and robust.time_map(one[:0], 0).used == 0
     assert len(k.time_map.signatures) == versions
+
+
+@pytest.mark.parametrize('power', [1.0, 0.5])
+def test_the_decode_interpolates_the_latency_rows_as_the_upsampled_maps(calib, plane_frames,
+                                                                        power, monkeypatch):
+    """The field's rows blended in the decode (numba) give what the (H, W) maps give.
+
+    Depth, lines and stats are the same either way — and the decode's lines, residuals and
+    depths — and the field's lazy per-pixel map is the bilinear upsampling of its filled
+    block grid.
+    """
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    f = frames[1]
+    origin = int(f.triggers['t'][0])
+    est = DepthEstimator(calib, DepthConfig(backend='numba'))
+    out = {}
+    for rows in (True, False):
+        monkeypatch.setattr(DepthEstimator, 'field_rows_in_decode', rows)
+        out[rows] = est.depth_from_events(f.events, origin, power=power)
+    a, b = out[True], out[False]
+    np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.line_integer, b.line_integer)
+    assert a.stats == b.stats and a.stats['valid'] > 50000
+    field = a.latency_field
+    assert field.corrects_distance
+    np.testing.assert_array_equal(
+        a.latency_us, lf.upsample_blocks(field.filled_us, est.shape, field.block, 'numpy'))
+    np.testing.assert_array_equal(a.latency_us, b.latency_us)
+    # the decode itself, residuals included (they move with any latency change)
+    tmap = est.time_map(f.events, origin).time_us
+    field = est.latency_field(tmap, power=power)
+    prior = est.prior_for(power)
+    decoded = {}
+    for rows in (True, False):
+        monkeypatch.setattr(DepthEstimator, 'field_rows_in_decode', rows)
+        decoded[rows] = [x.copy() for x in est._decode(tmap, field, prior)]
+    for x, y in zip(decoded[True], decoded[False]):
+        np.testing.assert_array_equal(x, y)

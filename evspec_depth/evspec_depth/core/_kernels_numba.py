@@ -1038,7 +1038,8 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                        line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_norm2,
                        ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
                        out_depth, line_start, gate_offset, cos_min, out_gate, floor_law,
-                       floor_flags, floor_rows):
+                       floor_flags, floor_rows, latency_rows, inverse_rows, block,
+                       row_fields):
     """:func:`decode_lines` in two vectorisable float32 loops per row.
 
     The arithmetic of :func:`decode_lines` in float32 (twice the AVX2 lanes of float64:
@@ -1063,10 +1064,18 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
     count per row in ``floor_rows`` (H,) int32; ``floor_law`` (6,): ``(offset, c1, c2,
     c3, 1 / reflectance_max, tolerance − FLOOR_SCREEN_MARGIN_US)``. The floor then skips
     its own screen.
+
+    ``latency_rows`` / ``inverse_rows`` (nby, W) float64 (size 0: use the full maps): the
+    block grids upsampled along x (:func:`upsample_rows_x`); each row of the field is then
+    interpolated here into ``row_fields`` (2, W) float32 with the arithmetic of
+    :func:`upsample_blocks`, so the (H, W) maps ``latency`` / ``inverse_reflectance`` are
+    neither written nor read (they may be empty).
     """
     height, width = tmap.shape
     f32 = np.float32
-    correct = inverse_reflectance.size > 0
+    from_rows = latency_rows.size > 0
+    correct = inverse_reflectance.size > 0 or inverse_rows.size > 0
+    nby = latency_rows.shape[0]
     screen = floor_flags.size > 0 and out_gate.size > 0
     law = np.zeros(6, np.float32)
     for i in range(min(floor_law.size, 6) if screen else 0):
@@ -1091,17 +1100,27 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
     top = f32(lines - 1.0)
     nan = f32(np.nan)
     for v in range(height):
+        if from_rows:
+            y0, y1, wy = _upsample_tap(v, block, nby)
+            lat_row = row_fields[0]
+            _blend_rows(latency_rows[y0], latency_rows[y1], wy, lat_row)
+            inv_row = row_fields[1]
+            if correct:
+                _blend_rows(inverse_rows[y0], inverse_rows[y1], wy, inv_row)
+        else:
+            lat_row = latency[v]
+            inv_row = inverse_reflectance[v] if correct else latency[v]
         if correct:
             for u in range(width):
-                k, r = _pass_line32(tmap[v, u] - latency[v, u], phase_even[v, u],
+                k, r = _pass_line32(tmap[v, u] - lat_row[u], phase_even[v, u],
                                     phase_odd[v, u], s0, period, inv_period)
                 z = _depth_of_line(k, ray_a[v, u], ray_b[v, u], centre, inv_focal, al, be)
                 d2 = z * z * ray_norm2[v, u] - two * z * ray_dot_centre[v, u] + c2
-                lat = off + coeff * d2 * inverse_reflectance[v, u]
-                pixel_latency[u] = lat if z > zero else latency[v, u]
+                lat = off + coeff * d2 * inv_row[u]
+                pixel_latency[u] = lat if z > zero else lat_row[u]
         else:
             for u in range(width):
-                pixel_latency[u] = latency[v, u]
+                pixel_latency[u] = lat_row[u]
         if out_gate.size == 0:
             for u in range(width):
                 tv = tmap[v, u]
@@ -2464,6 +2483,26 @@ def block_inverse_reflectance(tmean, filled, latency, phase_even, phase_odd, ray
         inverse_current = max((lat - law_offset) / law_coeff, 0.0) \
             if lat > law_offset else 0.0
         out[b] = inverse_current / max(d2, 1e-6)
+
+
+@_jit
+def upsample_rows_x(values, block, width, out):
+    """Upsample each block row along x: the first half of :func:`upsample_blocks`.
+
+    ``values`` (nby, nbx) float64 → ``out`` (nby, width) float64, the same arithmetic.
+    """
+    nby, nbx = values.shape
+    for x in range(width):
+        x0, x1, wx = _upsample_tap(x, block, nbx)
+        for by in range(nby):
+            out[by, x] = values[by, x0] * (1.0 - wx) + values[by, x1] * wx
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _blend_rows(top, bottom, wy, out):
+    """``out = top · (1 − wy) + bottom · wy`` (float64 → float32), as :func:`upsample_blocks`."""
+    for x in range(out.size):
+        out[x] = top[x] * (1.0 - wy) + bottom[x] * wy
 
 
 @_jit

@@ -97,7 +97,6 @@ class LatencyPrior:
         return np.where(target > self.offset_us, 0.5 * (lo + hi), 0.0)
 
 
-@dataclass
 class LatencyField:
     """Latency estimate of one scan.
 
@@ -106,14 +105,47 @@ class LatencyField:
     bool; ``votes`` (nby, nbx) pixels per block; ``inverse_reflectance`` (H, W) float32
     [1/m²] ``1/q`` with ``q = I · d²`` the effective reflectance of each block's surface,
     for the per-pixel distance correction (None without a light-dependent law).
+
+    Both per-pixel maps are the bilinear upsampling (:func:`upsample_blocks`) of the filled
+    block grids ``filled_us`` / ``filled_inverse`` (nby, nbx) float64, made on first use:
+    the numba decode interpolates each row itself from the grids and never needs them.
     """
 
-    pixel_us: np.ndarray
-    block_us: np.ndarray
-    ambiguous: np.ndarray
-    votes: np.ndarray
-    block: int
-    inverse_reflectance: np.ndarray = None
+    def __init__(self, shape, block_us, ambiguous, votes, block, filled_us,
+                 filled_inverse=None, backend=None):
+        self.shape = tuple(shape)
+        self.block_us = block_us
+        self.ambiguous = ambiguous
+        self.votes = votes
+        self.block = int(block)
+        self.filled_us = filled_us
+        self.filled_inverse = filled_inverse
+        self._backend = backend
+        self._pixel_us = None
+        self._inverse = None
+
+    @property
+    def pixel_us(self):
+        """Return the latency per pixel (H, W) float32 [µs] (upsampled on first use)."""
+        if self._pixel_us is None:
+            self._pixel_us = upsample_blocks(self.filled_us, self.shape, self.block,
+                                             self._backend)
+        return self._pixel_us
+
+    @property
+    def inverse_reflectance(self):
+        """Return ``1/q`` per pixel (H, W) float32 [1/m²], or None (upsampled on first use)."""
+        if self.filled_inverse is None:
+            return None
+        if self._inverse is None:
+            self._inverse = upsample_blocks(self.filled_inverse, self.shape, self.block,
+                                            self._backend)
+        return self._inverse
+
+    @property
+    def corrects_distance(self):
+        """Tell whether the field carries the per-pixel distance correction (``1/q``)."""
+        return self.filled_inverse is not None
 
 
 def _block_grid(shape, block):
@@ -512,14 +544,13 @@ def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
         neighbour_radius=neighbour_radius, time_offset_us=time_offset_us, backend=backend,
         block_time_us=tmean)
     filled = _fill_missing(latency)
-    field = upsample_blocks(filled, geometry.shape, block, backend)
-    inverse_reflectance = None
+    filled_inverse = None
     if per_pixel and prior.has_law:
         # 1/q = (1/I) / d²: linear in the latency excess, so it interpolates like the field
         w = _block_inverse_reflectance(model, prior, tmean, filled, latency, backend)
-        inverse_reflectance = upsample_blocks(_fill_missing(w), geometry.shape, block,
-                                              backend)
-    return LatencyField(field, latency, ambiguous, votes, block, inverse_reflectance)
+        filled_inverse = _fill_missing(w)
+    return LatencyField(geometry.shape, latency, ambiguous, votes, block, filled,
+                        filled_inverse, backend)
 
 
 @dataclass

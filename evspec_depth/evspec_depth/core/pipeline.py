@@ -32,6 +32,8 @@ from .time_map import TIME_STATISTICS, TimeMap, TimeMapError, build_time_map, ke
 
 _NO_GATE = np.zeros((0, 0), np.uint8)
 _NO_ROWS = np.zeros(0, np.int32)
+_NO_FIELD = np.zeros((0, 0), np.float32)
+_NO_ROWS_F64 = np.zeros((0, 0))
 _NO_LAW = np.zeros(0)
 
 
@@ -139,7 +141,8 @@ class DepthResult:
 
     ``depth`` float32 [m] (NaN = none); ``line`` float32 fractional projector line used
     (NaN = none); ``line_integer`` int32 decoded line (-1 = none); ``time_us`` float32 time
-    map [µs since the origin]; ``latency_us`` float32 latency field [µs]; ``stats``: pixel
+    map [µs since the origin]; ``latency_us`` float32 latency field [µs] (of
+    ``latency_field``, upsampled on first use); ``stats``: pixel
     counts (``pixels_with_events``, ``decoded``, ``refined``, ``rejected_support``,
     ``rejected_surface``,
     ``valid``) and ``ms``: per-stage timings [ms].
@@ -149,9 +152,14 @@ class DepthResult:
     line: np.ndarray
     line_integer: np.ndarray
     time_us: np.ndarray
-    latency_us: np.ndarray
+    latency_field: lf.LatencyField
     stats: dict = field(default_factory=dict)
     ms: dict = field(default_factory=dict)
+
+    @property
+    def latency_us(self):
+        """Return the latency field per pixel (H, W) float32 [µs] (upsampled on first use)."""
+        return self.latency_field.pixel_us
 
     @property
     def fill_count(self):
@@ -303,6 +311,9 @@ class DepthEstimator:
                 'gate': np.empty((height, width), np.uint8),
                 'floor_flags': np.empty((height, width), np.uint8),
                 'floor_rows': np.empty(height, np.int32),
+                # the latency field's block rows upsampled along x, and one row of it
+                'field_rows': np.empty((2, self.block_model.shape[0], width)),
+                'row_fields': np.empty((2, width), np.float32),
             }
         return self._scratch
 
@@ -541,12 +552,12 @@ class DepthEstimator:
                  'valid': int(valid),
                  'ambiguous_blocks': int(np.count_nonzero(field_.ambiguous))}
         return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,
-                           latency_us=field_.pixel_us, stats=stats, ms=ms)
+                           latency_field=field_, stats=stats, ms=ms)
 
     def _decode(self, tmap, field_, prior):
         """Integer lines with the numba kernel into reused scratch (numpy when it can't)."""
         g = self.geometry
-        correct = field_.inverse_reflectance is not None
+        correct = field_.corrects_distance
         if (correct and len(prior.coeffs) > 1) or not self.geometry.uniform_starts:
             return ln.decode_lines(tmap, field_.pixel_us, g, field_.inverse_reflectance,
                                    prior, self.backend)
@@ -559,9 +570,23 @@ class DepthEstimator:
             law = np.array((prior.offset_us,) + coeffs + (
                 1.0 / prior.reflectance_max,
                 self.config.pixel_floor_tolerance_us - numba_kernels().FLOOR_SCREEN_MARGIN_US))
-        numba_kernels().decode_lines_split(
-            tmap, field_.pixel_us,
-            field_.inverse_reflectance if correct else np.zeros((0, 0), np.float32),
+        kernels = numba_kernels()
+        if self.field_rows_in_decode:
+            # the field's rows interpolated in the decode from the block grids upsampled
+            # along x: no (H, W) latency maps written and read back
+            rows = b['field_rows']
+            kernels.upsample_rows_x(field_.filled_us, int(field_.block), int(g.width),
+                                    rows[0])
+            if correct:
+                kernels.upsample_rows_x(field_.filled_inverse, int(field_.block),
+                                        int(g.width), rows[1])
+            maps = (_NO_FIELD, _NO_FIELD)
+            rows = (rows[0], rows[1] if correct else _NO_ROWS_F64)
+        else:
+            maps = (field_.pixel_us, field_.inverse_reflectance if correct else _NO_FIELD)
+            rows = (_NO_ROWS_F64, _NO_ROWS_F64)
+        kernels.decode_lines_split(
+            tmap, maps[0], maps[1],
             float(prior.offset_us) if correct else 0.0,
             float(prior.coeffs[0]) if correct and prior.coeffs else 0.0,
             g.phase_even_us, g.phase_odd_us, g.scan_start_us, g.line_period_us,
@@ -569,7 +594,8 @@ class DepthEstimator:
             g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, b['row_latency'],
             line_int, b['resid'], b['depth0'], g.line_start_us, float(prior.offset_us),
             float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE, law,
-            b['floor_flags'] if screen else _NO_GATE, b['floor_rows'] if screen else _NO_ROWS)
+            b['floor_flags'] if screen else _NO_GATE, b['floor_rows'] if screen else _NO_ROWS,
+            rows[0], rows[1], int(field_.block), b['row_fields'])
         self._gate_valid = self._gate_wanted()
         self._floor_screened = screen
         return line_int, b['resid'], b['depth0']
@@ -589,6 +615,10 @@ class DepthEstimator:
         return ln.enforce_latency_floor(tmap, line_int, resid, depth0, self.geometry, prior,
                                         c.pixel_floor_tolerance_us, gate, self.backend,
                                         screened)
+
+    field_rows_in_decode = True
+    """Let the decode interpolate the latency field's rows from the block grids (False:
+    from the upsampled (H, W) maps; the same result, tests compare both)."""
 
     fuse_floor_screen = True
     """Let the decode make the latency floor's screen while each row is in cache (False:
