@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from depth_test_helpers import plane_time_map
+from depth_test_helpers import depth_both_ways, plane_time_map
 
 from evspec_depth.core import geometry as geo
 from evspec_depth.core import latency_field as lf
@@ -392,28 +392,15 @@ def test_the_decode_interpolates_the_latency_rows_as_the_upsampled_maps(calib, p
     depths — and the field's lazy per-pixel map is the bilinear upsampling of its filled
     block grid.
     """
-    from evspec_depth.core.backend import numba_kernels
-    if numba_kernels() is None:
-        pytest.skip('numba not importable')
-    frames, _ = plane_frames
-    f = frames[1]
-    origin = int(f.triggers['t'][0])
-    est = DepthEstimator(calib, DepthConfig(backend='numba'))
-    out = {}
-    for rows in (True, False):
-        monkeypatch.setattr(DepthEstimator, 'field_rows_in_decode', rows)
-        out[rows] = est.depth_from_events(f.events, origin, power=power)
-    a, b = out[True], out[False]
-    np.testing.assert_array_equal(a.depth, b.depth)
-    np.testing.assert_array_equal(a.line_integer, b.line_integer)
-    assert a.stats == b.stats and a.stats['valid'] > 50000
+    a, est, events, origin = depth_both_ways(calib, plane_frames, 'field_rows_in_decode',
+                                             power, monkeypatch)
+    assert a.stats['valid'] > 50000
     field = a.latency_field
     assert field.corrects_distance
     np.testing.assert_array_equal(
         a.latency_us, lf.upsample_blocks(field.filled_us, est.shape, field.block, 'numpy'))
-    np.testing.assert_array_equal(a.latency_us, b.latency_us)
     # the decode itself, residuals included (they move with any latency change)
-    tmap = est.time_map(f.events, origin).time_us
+    tmap = est.time_map(events, origin).time_us
     field = est.latency_field(tmap, power=power)
     prior = est.prior_for(power)
     decoded = {}

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from depth_test_helpers import depth_both_ways
 
 from evspec_depth.core import lines as ln
 from evspec_depth.core import surface_envelope as se
@@ -117,19 +118,5 @@ def test_the_decodes_floor_screen_gives_the_floors_own_result(calib, plane_frame
     3 µs higher); the depth, lines and stats are the same with the screen made by the
     decode or by the floor kernel.
     """
-    from evspec_depth.core.backend import numba_kernels
-    if numba_kernels() is None:
-        pytest.skip('numba not importable')
-    frames, _ = plane_frames
-    f = frames[1]
-    origin = int(f.triggers['t'][0])
-    est = DepthEstimator(calib, DepthConfig(backend='numba'))
-    out = {}
-    for fused in (True, False):
-        monkeypatch.setattr(DepthEstimator, 'fuse_floor_screen', fused)
-        out[fused] = est.depth_from_events(f.events, origin, power=power)
-    a, b = out[True], out[False]
-    np.testing.assert_array_equal(a.depth, b.depth)
-    np.testing.assert_array_equal(a.line_integer, b.line_integer)
-    assert a.stats == b.stats
+    a, _, _, _ = depth_both_ways(calib, plane_frames, 'fuse_floor_screen', power, monkeypatch)
     assert a.stats['floor_moved'] > (200 if power < 1.0 else 50)
