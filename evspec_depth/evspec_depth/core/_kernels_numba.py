@@ -532,13 +532,15 @@ def _floor_line(t, k, z, pe, po, line_start, n2, dc, centre_norm2, law_offset, l
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _floor_screen_row(line_row, depth_row, time_row, even_row, odd_row, norm_row, dot_row, s0,
-                      period, two, cn2, inv_rmax32, off32, c1, c2, c3, limit32, one, zero,
-                      flags):
+                      period, cn2, inv_rmax32, off32, c1, c2, c3, limit32, flags):
     """Screen one row for the latency floor (float32) into ``flags`` (W,) uint8; count them.
 
     Every argument but the rows is float32 (a float64 constant would halve the lanes).
     """
     f32 = np.float32
+    one = f32(1.0)
+    zero = f32(0.0)
+    two = f32(2.0)
     count = 0
     for u in range(line_row.size):
         k = line_row[u]
@@ -582,7 +584,6 @@ def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_
     beta32 = f32(beta)
     s0 = f32(scan_start_us)
     period = f32(line_period_us)
-    two = f32(2.0)
     c = np.zeros(3)
     for i in range(min(law_coeffs.size, 3)):
         c[i] = law_coeffs[i]
@@ -593,8 +594,6 @@ def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_
     cn2 = f32(centre_norm2)
     gated = gate.size > 0
     moved = 0
-    one = f32(1.0)
-    zero = f32(0.0)
     for v in range(height):
         if presorted:
             count = screened_rows[v]
@@ -602,8 +601,8 @@ def enforce_latency_floor(tmap, line, resid, depth, phase_even, phase_odd, line_
         else:
             count = _floor_screen_row(line[v], depth[v], tmap[v], phase_even[v],
                                       phase_odd[v], ray_norm2[v], ray_dot_centre[v], s0,
-                                      period, two, cn2, inv_rmax32, off32, c1, c2, c3,
-                                      limit32, one, zero, flags)
+                                      period, cn2, inv_rmax32, off32, c1, c2, c3, limit32,
+                                      flags)
             row_flags = flags
         for u in range(width if count else 0):
             if row_flags[u] == 0:
@@ -1154,8 +1153,8 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
             # the floor's screen (enforce_latency_floor) on the pixels just written
             floor_rows[v] = _floor_screen_row(
                 out_line[v], out_depth[v], tmap[v], phase_even[v], phase_odd[v],
-                ray_norm2[v], ray_dot_centre[v], s0, period, two, c2, f_rmax, f_off, f_c1,
-                f_c2, f_c3, f_limit, one, zero, floor_flags[v])
+                ray_norm2[v], ray_dot_centre[v], s0, period, c2, f_rmax, f_off, f_c1, f_c2,
+                f_c3, f_limit, floor_flags[v])
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
@@ -2512,19 +2511,13 @@ def upsample_blocks(values, block, out):
     Block centres at ``b·block + (block − 1)/2`` px, edges held (OpenCV's ``INTER_LINEAR``
     for an integer scale); weights and sums in float64, one rounding to float32.
     """
-    nby, nbx = values.shape
+    nby = values.shape[0]
     height, width = out.shape
     rows = np.empty((nby, width), np.float64)     # each block row upsampled along x
-    for x in range(width):
-        x0, x1, wx = _upsample_tap(x, block, nbx)
-        for by in range(nby):
-            rows[by, x] = values[by, x0] * (1.0 - wx) + values[by, x1] * wx
+    upsample_rows_x(values, block, width, rows)
     for y in range(height):
         y0, y1, wy = _upsample_tap(y, block, nby)
-        top = rows[y0]
-        bottom = rows[y1]
-        for x in range(width):
-            out[y, x] = top[x] * (1.0 - wy) + bottom[x] * wy
+        _blend_rows(rows[y0], rows[y1], wy, out[y])
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
