@@ -210,11 +210,13 @@ def test_fused_refine_and_finish_agrees_with_the_numpy_stages(calib, refine):
     staged = DepthEstimator(calib, config.with_changes(backend='numpy'))
     for seed in range(2):
         line = _noisy_ramp_lines(seed)
-        got_line, got_depth, got_rejected, got_valid = fused.refine_finish(line, 1)
+        got_line, got_depth, got_rejected, got_valid, got_decoded = \
+            fused.refine_finish(line, 1)
         fit = ln.refine_lines(line, 5, 3, 0.75, 'numpy') if refine else None
         want_line, want_depth, want_rejected = staged.finalize(line, fit, 1)
         assert got_rejected == want_rejected > 0
         assert got_valid == np.count_nonzero(np.isfinite(got_depth))
+        assert got_decoded == np.count_nonzero(line >= 0)
         np.testing.assert_array_equal(np.isfinite(got_depth), np.isfinite(want_depth))
         have = np.isfinite(got_depth)
         np.testing.assert_allclose(got_line[have], want_line[have], atol=1e-4)
@@ -263,7 +265,7 @@ def test_fused_refine_fits_clipped_windows_as_the_staged_kernels(calib, hole_fra
     dense = _clipped_windows_per_row(line) * kernels.CLIPPED_DENSE_DIVISOR > line.shape[1]
     # (the top and bottom rows' windows all meet the image edge: dense on any scene)
     assert dense.all() if hole_fraction > 0.1 else not dense[5:-5].any()
-    got_line, got_depth, _, _ = fused.refine_finish(line, 1)
+    got_line, got_depth, _, _, _ = fused.refine_finish(line, 1)
     fit = ln.refine_lines(line, 5, 3, 0.75, 'numba')
     old_line, old_depth, _ = fused.finalize(line, fit, 1)
     np.testing.assert_array_equal(got_line, old_line)

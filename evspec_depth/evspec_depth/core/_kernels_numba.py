@@ -1288,7 +1288,8 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     ``fit_row`` (W,) float64, ``support_row`` (W,) int32, ``support`` (H, W) uint8 (the
     rows' support counts, read back by the refit instead of counting again). Outputs
     ``out_line`` / ``out_depth`` (H, W)
-    float32, NaN = none. Returns ``(rejected by support, valid pixels, off pixels)``.
+    float32, NaN = none. Returns ``(rejected by support, valid pixels, off pixels,
+    decoded pixels)`` (decoded: ``line ≥ 0``, counted in the last loop over each row).
     """
     height, width = line.shape
     full = 2 * half + 1
@@ -1304,6 +1305,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     nflag = 0
     rejected = 0
     valid = 0
+    decoded = 0
     lag = half if refine else 0
     # a dense row's clipped windows, all at once: Σ k, Σ j·k over the window's rows, the
     # rows below / above the pixel in it, and whether the run still goes on downwards
@@ -1448,6 +1450,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
             support[v, u] = support_row[u]
         row_rejected = 0
         row_valid = 0
+        row_decoded = 0
         if analytic:
             for u in range(width):
                 k = line[v, u]
@@ -1459,6 +1462,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 keep = has & (~weak) & (z >= min_d32) & (z <= max_d32)
                 row_rejected += np.int32(has & weak)
                 row_valid += np.int32(keep)
+                row_decoded += np.int32(has)
                 out_line[v, u] = ln if keep else np.nan
                 out_depth[v, u] = z if keep else np.nan
         else:
@@ -1473,10 +1477,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
                 keep = has & (~weak) & (z >= min_depth) & (z <= max_depth)
                 row_rejected += np.int32(has & weak)
                 row_valid += np.int32(keep)
+                row_decoded += np.int32(has)
                 out_line[v, u] = ln if keep else np.nan
                 out_depth[v, u] = z if keep else np.nan
         rejected += row_rejected
         valid += row_valid
+        decoded += row_decoded
     # refit, without the off pixels, every pixel whose window holds one (the column
     # code's second fit; windows without an off pixel keep their first fit): per off
     # pixel the rows of its column whose window reaches it, with the window's integer
@@ -1539,7 +1545,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         resume[u, 3], resume[u, 4], resume[u, 5] = mk, mjk, hi
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
-    return rejected, valid, nflag
+    return rejected, valid, nflag, decoded
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')

@@ -522,7 +522,7 @@ class DepthEstimator:
         t = time.perf_counter()
         if fast:
             # refine + support filter + triangulation fused in one row-major kernel
-            line, depth, rejected, valid = self.refine_finish(line_int, support)
+            line, depth, rejected, valid, decoded = self.refine_finish(line_int, support)
             ms['refine'] = 0.0
         else:
             fit = None
@@ -533,6 +533,7 @@ class DepthEstimator:
             t = time.perf_counter()
             line, depth, rejected = self.finalize(line_int, fit, support)
             valid = int(np.count_nonzero(np.isfinite(depth)))
+            decoded = int(np.count_nonzero(line_int >= 0))
         off_surface = 0
         if support > 0 and c.surface_support_lines > 0:
             off_surface = ln.surface_support_filter(line, depth, self._row_slope,
@@ -544,7 +545,7 @@ class DepthEstimator:
         if pixels_with_events is None:
             pixels_with_events = int(np.count_nonzero(np.isfinite(tmap)))
         stats = {'pixels_with_events': int(pixels_with_events),
-                 'decoded': int(np.count_nonzero(line_int >= 0)),
+                 'decoded': int(decoded),
                  'rejected_support': int(rejected), 'rejected_surface': int(off_surface),
                  'layer_blocks': int(layer_blocks),
                  'layer_relabelled': int(relabelled), 'envelope_moved': int(moved),
@@ -650,14 +651,15 @@ class DepthEstimator:
 
         The numba counterpart of :func:`.lines.refine_lines` + :meth:`finalize` (the same
         results). Returns ``(line float32 (H, W), depth float32 (H, W) [m], rejected
-        pixels, valid pixels)``.
+        pixels, valid pixels, decoded pixels)`` (decoded: ``line_int ≥ 0``, counted in the
+        kernel's last pass over each row rather than in a full-image numpy pass).
         """
         c = self.config
         g = self.geometry
         b = self._buffers()
         out_line = np.empty(line_int.shape, np.float32)
         out_depth = np.empty(line_int.shape, np.float32)
-        rejected, valid, _ = numba_kernels().refine_finish(
+        rejected, valid, _, decoded = numba_kernels().refine_finish(
             np.ascontiguousarray(line_int, np.int32), bool(c.refine),
             int(c.refine_half_window), int(c.refine_jump_lines),
             float(c.refine_reject_lines), int(min_support), bool(g.analytic), g.line_centre,
@@ -665,7 +667,7 @@ class DepthEstimator:
             g.plane_normal, g.plane_offset, g.plane_table_steps, c.min_depth_m,
             c.max_depth_m, b['run_start'], b['window_sum'], b['off_mask'], b['off_pixels'],
             b['fit_row'], b['support_row'], out_line, out_depth, b['support'])
-        return out_line, out_depth, int(rejected), int(valid)
+        return out_line, out_depth, int(rejected), int(valid), int(decoded)
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.
