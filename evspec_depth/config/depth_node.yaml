@@ -29,6 +29,7 @@ evspec_depth:
     queue_size: 2
     organized_cloud: true
     publish_points: true
+    decode_while_arriving: true     # false: decode every row at the scan's close
     skip_when_behind: true          # false on bag replay: process every scan
     drop_incomplete_scans: false    # true: never publish a scan that lost packets
     events_history: 100             # packets kept while busy; 500+ on bag replay

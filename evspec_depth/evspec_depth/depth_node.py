@@ -83,6 +83,7 @@ class NodeConfig:
     event_camera_topic: str
     readout_limit_mev_s: float
     backend: str
+    decode_while_arriving: bool
 
 
 @dataclass
@@ -131,6 +132,7 @@ class DepthNode(Node):
         self.decoder = PacketDecoder(self.width, self.height)
         self.readout = ReadoutMonitor(self.node_config.readout_limit_mev_s)
         self.geometry = self.stream.estimator.geometry
+        self.stream.estimator.decode_while_arriving = self.node_config.decode_while_arriving
         load_kernels(self.stream.estimator, self.readout)
         self.frame_id = self.node_config.frame_id or cam.frame_id or \
             'evspec_camera_optical_frame'
@@ -263,6 +265,11 @@ class DepthNode(Node):
                                          read_only=True),
             publish_points=declare_bool(self, 'publish_points', True,
                                         'publish depth/points', read_only=True),
+            decode_while_arriving=declare_bool(
+                self, 'decode_while_arriving', True, 'decode the rows whose latency field '
+                'is settled while the scan still arrives (less work left at its close: '
+                'lower latency, more CPU per scan; false: all at the close; the same '
+                'depth)', read_only=True),
             skip_when_behind=declare_bool(self, 'skip_when_behind', True,
                                           'skip a completed scan when newer data waits '
                                           '(bounded latency live); false: every scan (bag '

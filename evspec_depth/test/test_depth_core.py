@@ -152,6 +152,28 @@ def test_block_upsampling_is_opencvs_bilinear_rule_on_both_backends(shape, block
     assert got[0][0, 0] == np.float32(values[0, 0])       # the edges hold the edge cells
 
 
+def test_filling_missing_blocks_is_the_same_on_both_backends():
+    """Random grids with holes (NaN, inf, none valid, an ROI's ring): the same bits."""
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    rng = np.random.default_rng(5)
+    grids = []
+    for trial in range(60):
+        grid = rng.normal(10.0, 3.0, (rng.integers(1, 31), rng.integers(1, 41)))
+        grid[rng.random(grid.shape) < rng.random()] = np.nan
+        grid[rng.random(grid.shape) < 0.05] = np.inf
+        grids.append(grid)
+    roi = np.full((30, 40), np.nan)
+    roi[8:22, 10:30] = rng.normal(10.0, 1.0, (14, 20))
+    grids += [roi, np.full((4, 5), np.nan)]
+    for grid in grids:
+        want = lf._fill_missing(grid, 'numpy')
+        got = lf._fill_missing(grid, 'numba')
+        np.testing.assert_array_equal(got.view(np.uint64), want.view(np.uint64))
+        assert np.isfinite(got).all()
+
+
 def test_latency_floor_picks_the_multiple_of_two_line_periods(calib):
     prior = lf.LatencyPrior(5.0, (2.0,), reflectance_max=1.0, tolerance_us=4.0)
     assert prior.floor_us(np.array(1.0)) == pytest.approx(7.0)

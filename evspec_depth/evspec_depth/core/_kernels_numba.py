@@ -1038,8 +1038,13 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
                        ray_dot_centre, centre_norm2, pixel_latency, out_line, out_resid,
                        out_depth, line_start, gate_offset, cos_min, out_gate, floor_law,
                        floor_flags, floor_rows, latency_rows, inverse_rows, block,
-                       row_fields):
+                       row_fields, row_mask):
     """:func:`decode_lines` in two vectorisable float32 loops per row.
+
+    ``row_mask`` (H,) uint8 (size 0: every row): decode only the rows at 1; the others'
+    outputs are left as they are. Each row's outputs depend only on its own time-map row,
+    its field rows and the tables, so rows decoded in separate calls (the early decode
+    while a scan arrives, ``PartialTimeMap``) equal one whole call.
 
     The arithmetic of :func:`decode_lines` in float32 (twice the AVX2 lanes of float64:
     the decode takes half the time). The inputs are float32 maps and times below 2^24 µs
@@ -1098,7 +1103,10 @@ def decode_lines_split(tmap, latency, inverse_reflectance, law_offset, law_coeff
     two = f32(2.0)
     top = f32(lines - 1.0)
     nan = f32(np.nan)
+    masked = row_mask.size > 0
     for v in range(height):
+        if masked and row_mask[v] == 0:
+            continue
         if from_rows:
             y0, y1, wy = _upsample_tap(v, block, nby)
             lat_row = row_fields[0]
@@ -2226,8 +2234,11 @@ def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b,
 @_jit
 def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, out_time,
                              phase_even, phase_odd, scan_start_us, line_period_us, block,
-                             nbx, row_step, hist, tsum, tcount, voted_rows):
+                             nbx, row_step, hist, tsum, tcount, voted_rows, changed_rows):
     """:func:`time_map_first_add` that keeps the votes of rows ``< voted_rows`` current.
+
+    ``changed_rows`` (H,) uint8 (size 0: not kept): set to 1 for every row ``< voted_rows``
+    whose map this call changes (the rows an early decode must redo).
 
     Those rows were voted already (:func:`block_hough_rows`); when a voting pixel there
     (every ``row_step``-th column) gets its time or an earlier one, its old votes are
@@ -2249,6 +2260,7 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
     step = np.uint64(row_step)
     blk = np.uint64(block)
     voted = np.uint64(max(voted_rows, 0))
+    mark = changed_rows.size > 0
     for i in range(t.size):
         if p[i] == 0:
             continue
@@ -2269,6 +2281,8 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
             if fresh:
                 pixels += 1
             out_time[j] = rel
+            if mark and yi < voted:
+                changed_rows[yi] = 1
             if yi < voted and xi % step == 0:
                 b = (yi // blk) * np.uint64(nbx) + xi // blk
                 pe = phase_even[yi, xi]
@@ -2464,6 +2478,55 @@ def resolve_blocks(hist, votes, tmean, fixed_d2, phase_even, phase_odd, ray_a, r
     for b in range(nblocks):
         if out_ambiguous[b]:
             out_latency[b] = choice[b]
+
+
+@_jit
+def fill_missing(values, out):
+    """``latency_field._fill_missing`` into ``out`` (nby, nbx) float64, bit for bit.
+
+    Round by round, each missing (non-finite) cell with valid 3 × 3 neighbours takes
+    their sum / count as of the round's start, the neighbours summed row by row, left to
+    right, as the numpy path's shifted sums (its zeros add nothing); at most
+    ``max(nby, nbx)`` rounds; all zeros when no cell is valid.
+    """
+    nby, nbx = values.shape
+    missing = np.empty((nby, nbx), np.bool_)
+    left = 0
+    for i in range(nby):
+        for j in range(nbx):
+            value = values[i, j]
+            out[i, j] = value
+            missing[i, j] = not math.isfinite(value)
+            left += 1 if missing[i, j] else 0
+    if left == nby * nbx:
+        out[:, :] = 0.0
+        return
+    grown = np.empty((nby, nbx))
+    grow = np.zeros((nby, nbx), np.bool_)
+    for _ in range(max(nby, nbx)):
+        if left == 0:
+            break
+        for i in range(nby):
+            for j in range(nbx):
+                grow[i, j] = False
+                if not missing[i, j]:
+                    continue
+                acc = 0.0
+                count = 0.0
+                for y in range(i - 1, i + 2):
+                    for x in range(j - 1, j + 2):
+                        if 0 <= y < nby and 0 <= x < nbx and not missing[y, x]:
+                            acc += out[y, x]
+                            count += 1.0
+                if count > 0:
+                    grow[i, j] = True
+                    grown[i, j] = acc / count
+        for i in range(nby):
+            for j in range(nbx):
+                if grow[i, j]:
+                    out[i, j] = grown[i, j]
+                    missing[i, j] = False
+                    left -= 1
 
 
 @_jit

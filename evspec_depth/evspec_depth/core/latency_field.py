@@ -236,6 +236,18 @@ class BlockModel:
             'ray_y': np.ascontiguousarray(self.ray[..., 1].ravel()),
         }
 
+    def row_window(self, start, stop):
+        """Return the model of block rows ``[start, stop)`` (the arrays sliced, shared)."""
+        sub = object.__new__(BlockModel)
+        sub.geometry, sub.block, sub.centre = self.geometry, self.block, self.centre
+        sub.shape = (int(stop - start), self.shape[1])
+        sub.ray = self.ray[start:stop]
+        sub.phase = self.phase[:, start:stop]
+        sub.ray_a, sub.ray_b = self.ray_a[start:stop], self.ray_b[start:stop]
+        nbx = self.shape[1]
+        sub.flat = {name: values[start * nbx:stop * nbx] for name, values in self.flat.items()}
+        return sub
+
     def kernel_arguments(self):
         """Block arrays and scan constants in the order the numba block kernels take."""
         g = self.geometry
@@ -305,8 +317,16 @@ def _neighbour_median(values, valid, radius, where=None):
     return out
 
 
-def _fill_missing(values):
-    """Replace NaN cells by the mean of valid neighbours, growing outwards."""
+def _fill_missing(values, backend=None):
+    """Replace NaN cells by the mean of valid neighbours, growing outwards.
+
+    Each round, every missing cell with a valid 3 × 3 neighbour takes their mean (of the
+    round's start); the numba kernel sums them in the same order (bit for bit).
+    """
+    if resolve_backend(backend) == 'numba':
+        out = np.empty(values.shape)
+        numba_kernels().fill_missing(np.ascontiguousarray(values, np.float64), out)
+        return out
     out = values.copy()
     missing = ~np.isfinite(out)
     if missing.all():
@@ -521,19 +541,31 @@ def second_layer(depth_hist, min_votes, nearer=True, backend=None):
 
 def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
                            alias_ratio=0.7, neighbour_radius=3, time_offset_us=0.0,
-                           row_step=1, per_pixel=True, backend=None, votes=None):
+                           row_step=1, per_pixel=True, backend=None, votes=None,
+                           block_rows=None):
     """Estimate the :class:`LatencyField` of one scan's time map (see the module docstring).
 
     ``model``: :class:`BlockModel` of the geometry; ``prior``: :class:`LatencyPrior`;
     ``time_offset_us``: added to every latency candidate before the floor rule (used by
     the trigger-less origin search); ``per_pixel``: also return the effective reflectance
     field for the per-pixel distance correction; ``votes``: ``(hist, tsum, tcount)`` of
-    :func:`block_hough` when already counted (per packet, ``PartialTimeMap``).
+    :func:`block_hough` when already counted (per packet, ``PartialTimeMap``);
+    ``block_rows``: ``(start, stop)``, resolve only those block rows (an early decode's
+    field of rows a scan has delivered so far: its grids have ``stop − start`` rows,
+    ``shape`` those pixel rows; rows outside do not enter).
     """
     if votes is None:
         votes = block_hough(tmap, geometry, block, row_step=row_step, backend=backend)
     hist, tsum, tcount = votes
     nby, nbx = model.shape
+    shape = geometry.shape
+    if block_rows is not None:
+        start, stop = int(block_rows[0]), int(block_rows[1])
+        model = model.row_window(start, stop)
+        nby = stop - start
+        cells = slice(start * nbx, stop * nbx)
+        hist, tsum, tcount = hist[cells], tsum[cells], tcount[cells]
+        shape = (min(stop * block, shape[0]) - start * block, shape[1])
     period = 2.0 * geometry.line_period_us
     votes = tcount.reshape(nby, nbx)
     with np.errstate(invalid='ignore', divide='ignore'):
@@ -543,14 +575,14 @@ def estimate_latency_field(tmap, geometry, model, prior, block=16, min_votes=8,
         min_votes=max(1, min_votes // row_step), alias_ratio=alias_ratio,
         neighbour_radius=neighbour_radius, time_offset_us=time_offset_us, backend=backend,
         block_time_us=tmean)
-    filled = _fill_missing(latency)
+    filled = _fill_missing(latency, backend)
     filled_inverse = None
     if per_pixel and prior.has_law:
         # 1/q = (1/I) / d²: linear in the latency excess, so it interpolates like the field
         w = _block_inverse_reflectance(model, prior, tmean, filled, latency, backend)
-        filled_inverse = _fill_missing(w)
-    return LatencyField(geometry.shape, latency, ambiguous, votes, block, filled,
-                        filled_inverse, backend)
+        filled_inverse = _fill_missing(w, backend)
+    return LatencyField(shape, latency, ambiguous, votes, block, filled, filled_inverse,
+                        backend)
 
 
 @dataclass

@@ -35,6 +35,7 @@ _NO_ROWS = np.zeros(0, np.int32)
 _NO_FIELD = np.zeros((0, 0), np.float32)
 _NO_ROWS_F64 = np.zeros((0, 0))
 _NO_LAW = np.zeros(0)
+_NO_MASK = np.zeros(0, np.uint8)
 
 
 class DepthConfigError(ValueError):
@@ -145,7 +146,9 @@ class DepthResult:
     ``latency_field``, upsampled on first use); ``stats``: pixel
     counts (``pixels_with_events``, ``decoded``, ``refined``, ``rejected_support``,
     ``rejected_surface``,
-    ``valid``) and ``ms``: per-stage timings [ms].
+    ``valid``) and ``ms``: per-stage timings [ms] (``decode_early``: the time the rows
+    decoded while the scan arrived took then, not part of ``depth``); ``early_rows``: how
+    many of those rows the close kept.
     """
 
     depth: np.ndarray
@@ -155,6 +158,7 @@ class DepthResult:
     latency_field: lf.LatencyField
     stats: dict = field(default_factory=dict)
     ms: dict = field(default_factory=dict)
+    early_rows: int = 0
 
     @property
     def latency_us(self):
@@ -179,10 +183,16 @@ class PartialTimeMap:
     margin, ``DepthEstimator.row_complete_us``), the row is voted in one cache-friendly
     pass, and a later event there (a very late pixel) updates its votes on the spot. At
     the close only the rows still open are voted.
+
+    With ``DepthEstimator.decode_while_arriving`` the rows whose latency field is (very
+    likely) settled are also decoded in bands as they complete (:attr:`early`,
+    :class:`EarlyDecode`); ``changed_rows`` (H,) uint8 marks the voted rows a later event
+    changed, which the close decodes again.
     """
 
     def __init__(self, estimator, origin_us):
         g = estimator.geometry
+        self._estimator = estimator
         self._width, self._height = int(g.width), int(g.height)
         self.window_us = float(estimator.scan_window_us)
         self.origin_us = int(origin_us)
@@ -201,6 +211,8 @@ class PartialTimeMap:
         self.voted_rows = 0
         self._votes = (np.zeros((nby * nbx, lf.HOUGH_BINS), np.float32),
                        np.zeros(nby * nbx, np.float64), np.zeros(nby * nbx, np.int32))
+        self.changed_rows = np.zeros(g.height, np.uint8)
+        self.early = None
 
     def add(self, events):
         """Fold a chunk of the scan's events (``EVENT_DTYPE``, time ordered) into the map."""
@@ -215,13 +227,15 @@ class PartialTimeMap:
             events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
             self.window_us, self._width, self._height, self._flat, g.phase_even_us,
             g.phase_odd_us, g.scan_start_us, g.line_period_us, self.block, self._nbx,
-            self.row_step, hist, tsum, tcount, self.voted_rows)
+            self.row_step, hist, tsum, tcount, self.voted_rows, self.changed_rows)
         self.used += int(used)
         self.out_of_bounds += int(oob)
         self.outside_window += int(outside)
         self.pixels += int(pixels)
         done = int(np.searchsorted(self._row_complete_us, now_us, side='right'))
         self._vote_rows(done)
+        if self._estimator.decode_while_arriving:
+            self._estimator.decode_early(self)
         self.ms += 1e3 * (time.perf_counter() - t0)
 
     def _vote_rows(self, rows):
@@ -240,6 +254,50 @@ class PartialTimeMap:
         """Return the block votes of the whole map (voting the rows still open first)."""
         self._vote_rows(self._height)
         return self._votes
+
+    @property
+    def votes_so_far(self):
+        """Return the block votes of the rows voted so far (``voted_rows``; none voted)."""
+        return self._votes
+
+
+class EarlyDecode:
+    """The rows of one scan decoded while it arrives (:meth:`DepthEstimator.decode_early`).
+
+    ``line_int`` (H, W) int32: the scan's integer lines, the close decodes the other rows
+    into it (the residuals, depths and flags of these rows wait in the estimator's
+    scratch, which :attr:`DepthEstimator._scratch_owner` says is still theirs);
+    ``band_of_row`` (H,) int16: the band that decoded each row (-1 = none); ``bands``: per
+    band its first block row and the filled block grids of the field it used, ``(start,
+    filled_us, filled_inverse or None)`` (rows, nbx) float64 from block row ``start``,
+    which the close compares bit for bit with the same rows of its own field
+    (a row is kept when the block rows of both its field taps are equal and no later
+    event changed its time-map row: then its decode is the close's own); ``config`` /
+    ``prior``: what it was decoded with; ``frontier``: the next row to decode; ``ms``:
+    time spent.
+    """
+
+    def __init__(self, shape, config, prior, changed_rows):
+        self.line_int = np.empty(shape, np.int32)
+        self.band_of_row = np.full(shape[0], -1, np.int16)
+        self.bands = []
+        self.config = config
+        self.prior = prior
+        self.changed_rows = changed_rows
+        self.frontier = 0
+        self.ms = 0.0
+
+    @property
+    def rows(self):
+        """Return how many rows were decoded early."""
+        return int(np.count_nonzero(self.band_of_row >= 0))
+
+
+def _equal_bits(a, b):
+    """Elementwise: the cells of two float64 grids with the same bits (bool)."""
+    a = np.ascontiguousarray(a, np.float64)
+    b = np.ascontiguousarray(b, np.float64)
+    return a.view(np.uint64) == b.view(np.uint64)
 
 
 class DepthEstimator:
@@ -263,6 +321,14 @@ class DepthEstimator:
         self._monotone = se.line_depth_monotonicity(self.geometry)
         self._row_slope = ln.line_row_slope(self.geometry)
         self.row_complete_us = self._row_completion_us()
+        # each pixel row's two block-row taps of the bilinear field (the decode's rule)
+        taps = lf._upsample_taps(self.geometry.height, c.latency_block_px,
+                                 self.block_model.shape[0])
+        self._row_taps = (taps[0], taps[1])
+        taps = lf._upsample_taps(self.geometry.width, c.latency_block_px,
+                                 self.block_model.shape[1])
+        self._column_taps = (taps[0], taps[1])
+        self._scratch_owner = None      # the EarlyDecode whose rows the scratch holds
 
     ROW_LATENCY_MARGIN_US = 1000.0
     """Latency allowed after a row's last possible line before its votes are counted [µs]
@@ -438,8 +504,10 @@ class DepthEstimator:
         c = self.config
         votes = partial.votes if (partial.block, partial.row_step) == \
             (c.latency_block_px, c.latency_step) else None
+        early = partial.early if votes is not None and time_offset_us == 0.0 else None
         result = self.depth_from_time_map(partial.time_us, time_offset_us, power,
-                                          pixels_with_events=partial.pixels, votes=votes)
+                                          pixels_with_events=partial.pixels, votes=votes,
+                                          early=early)
         result.ms['time_map'] = 0.0
         result.ms['time_map_incremental'] = partial.ms
         result.ms['total'] = result.ms['depth']
@@ -454,10 +522,12 @@ class DepthEstimator:
             return self.prior
         return replace(self.prior, reflectance_max=self.prior.reflectance_max * float(power))
 
-    def latency_field(self, tmap, time_offset_us=0.0, power=1.0, votes=None):
+    def latency_field(self, tmap, time_offset_us=0.0, power=1.0, votes=None,
+                      block_rows=None):
         """Return the :class:`~.latency_field.LatencyField` of a time map.
 
-        ``votes``: the block votes when already counted (:class:`PartialTimeMap`).
+        ``votes``: the block votes when already counted (:class:`PartialTimeMap`);
+        ``block_rows``: ``(start, stop)``, only those block rows (an early decode's).
         """
         c = self.config
         return lf.estimate_latency_field(tmap, self.geometry, self.block_model,
@@ -465,20 +535,26 @@ class DepthEstimator:
                                          c.latency_block_px, time_offset_us=time_offset_us,
                                          row_step=c.latency_step,
                                          per_pixel=c.per_pixel_latency, backend=self.backend,
-                                         votes=votes)
+                                         votes=votes, block_rows=block_rows)
 
     def depth_from_time_map(self, tmap, time_offset_us=0.0, power=1.0,
-                            pixels_with_events=None, votes=None):
+                            pixels_with_events=None, votes=None, early=None):
         """Return the :class:`DepthResult` of a time map (H, W) float32 [µs since origin].
 
         ``pixels_with_events``: the count when the caller knows it (else counted here);
-        ``votes``: the latency field's block votes when already counted.
+        ``votes``: the latency field's block votes when already counted; ``early``: the
+        :class:`EarlyDecode` of rows decoded while the scan arrived (its rows are kept
+        where they equal what this decode would give, and redone elsewhere).
         """
         c = self.config
         g = self.geometry
         prior = self.prior_for(power)
         tmap = np.ascontiguousarray(tmap, np.float32)
         fast = self.backend == 'numba'
+        owner, self._scratch_owner = self._scratch_owner, None
+        if early is not None and not (owner is early and early.config is c
+                                      and early.prior == prior and fast):
+            early = None
         ms = {}
         t = time.perf_counter()
         field_ = self.latency_field(tmap, time_offset_us, power, votes)
@@ -487,7 +563,10 @@ class DepthEstimator:
         self._gate_valid = False
         self._floor_screened = False
         if fast:
-            line_int, resid, depth0 = self._decode(tmap, field_, prior)
+            if early is not None and not self._decode_in_kernel(field_, prior):
+                early = None
+            redo = self._rows_to_redo(early, field_, tmap) if early is not None else None
+            line_int, resid, depth0 = self._decode(tmap, field_, prior, early, redo)
         else:
             line_int, resid, depth0 = ln.decode_lines(tmap, field_.pixel_us, g,
                                                       field_.inverse_reflectance, prior,
@@ -542,6 +621,8 @@ class DepthEstimator:
             valid -= off_surface
         ms['finalize'] = 1e3 * (time.perf_counter() - t)
         ms['depth'] = sum(ms.values())
+        if early is not None:
+            ms['decode_early'] = early.ms
         if pixels_with_events is None:
             pixels_with_events = int(np.count_nonzero(np.isfinite(tmap)))
         stats = {'pixels_with_events': int(pixels_with_events),
@@ -553,17 +634,30 @@ class DepthEstimator:
                  'valid': int(valid),
                  'ambiguous_blocks': int(np.count_nonzero(field_.ambiguous))}
         return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,
-                           latency_field=field_, stats=stats, ms=ms)
+                           latency_field=field_, stats=stats, ms=ms,
+                           early_rows=0 if early is None else
+                           int(np.count_nonzero(redo == 0)))
 
-    def _decode(self, tmap, field_, prior):
-        """Integer lines with the numba kernel into reused scratch (numpy when it can't)."""
+    def _decode_in_kernel(self, field_, prior):
+        """Tell whether :meth:`_decode` runs the numba kernel (else the numpy path)."""
+        correct = field_.corrects_distance
+        return not ((correct and len(prior.coeffs) > 1) or not self.geometry.uniform_starts)
+
+    def _decode(self, tmap, field_, prior, early=None, row_mask=None, first_block_row=0):
+        """Integer lines with the numba kernel into reused scratch (numpy when it can't).
+
+        ``early``: its ``line_int`` is decoded into (rows ``row_mask`` (H,) uint8 only,
+        when given; the others keep what an earlier call wrote there and in the scratch);
+        ``first_block_row``: the block row where ``field_``'s grids start (an early
+        decode's field: the rows of ``row_mask`` have their taps inside it).
+        """
         g = self.geometry
         correct = field_.corrects_distance
-        if (correct and len(prior.coeffs) > 1) or not self.geometry.uniform_starts:
+        if not self._decode_in_kernel(field_, prior):
             return ln.decode_lines(tmap, field_.pixel_us, g, field_.inverse_reflectance,
                                    prior, self.backend)
         b = self._buffers()
-        line_int = np.empty(g.shape, np.int32)
+        line_int = early.line_int if early is not None else np.empty(g.shape, np.int32)
         screen = self._floor_screen_wanted(prior)
         law = _NO_LAW
         if screen:
@@ -575,12 +669,15 @@ class DepthEstimator:
         if self.field_rows_in_decode:
             # the field's rows interpolated in the decode from the block grids upsampled
             # along x: no (H, W) latency maps written and read back
-            rows = b['field_rows']
+            # (an early decode's field has only some block rows: the buffer is filled
+            # there and cut after them, so that the taps index it as the whole grid)
+            stop = first_block_row + field_.filled_us.shape[0]
+            rows = b['field_rows'][:, :stop]
             kernels.upsample_rows_x(field_.filled_us, int(field_.block), int(g.width),
-                                    rows[0])
+                                    rows[0, first_block_row:])
             if correct:
                 kernels.upsample_rows_x(field_.filled_inverse, int(field_.block),
-                                        int(g.width), rows[1])
+                                        int(g.width), rows[1, first_block_row:])
             maps = (_NO_FIELD, _NO_FIELD)
             rows = (rows[0], rows[1] if correct else _NO_ROWS_F64)
         else:
@@ -596,10 +693,113 @@ class DepthEstimator:
             line_int, b['resid'], b['depth0'], g.line_start_us, float(prior.offset_us),
             float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE, law,
             b['floor_flags'] if screen else _NO_GATE, b['floor_rows'] if screen else _NO_ROWS,
-            rows[0], rows[1], int(field_.block), b['row_fields'])
+            rows[0], rows[1], int(field_.block), b['row_fields'],
+            _NO_MASK if row_mask is None else row_mask)
         self._gate_valid = self._gate_wanted()
         self._floor_screened = screen
         return line_int, b['resid'], b['depth0']
+
+    decode_while_arriving = True
+    """Decode the rows of a per-packet scan in bands while it arrives (False: all at the
+    close; the same result, tests compare both)."""
+
+    EARLY_BAND_ROWS = 128
+    """Rows an early decode waits for before it runs: each run resolves the block rows
+    around its band again (plane, one process: 64 rows took 0.64 ms off the close for
+    1.66 ms more per scan while it arrived, 128 rows 0.67 for 1.32, 192 rows 0.44 for
+    0.85)."""
+
+    EARLY_MARGIN_BLOCK_ROWS = 1
+    """Block rows below the voted ones that an early row's field taps keep clear of: an
+    ambiguous block follows its neighbours' median and a missing one their mean, which
+    rows still open can change (the close checks every kept row anyway)."""
+
+    EARLY_CONTEXT_BLOCK_ROWS = 4
+    """Block rows above a band's first tap that its field resolves too: the ambiguous
+    blocks' neighbour median reaches 3 block rows (a missing block's fill may reach
+    further: then the close finds the difference and redoes the row)."""
+
+    def decode_early(self, partial):
+        """Decode the rows of ``partial`` whose field is settled, if a band of them is due.
+
+        Called by :meth:`PartialTimeMap.add` after each packet (numba path). The field is
+        resolved from the votes of the rows voted so far, over the block rows of the band
+        and :attr:`EARLY_CONTEXT_BLOCK_ROWS` above it; rows whose two field taps lie at
+        least :attr:`EARLY_MARGIN_BLOCK_ROWS` above the first block row with open rows
+        are decoded into ``partial.early`` (:class:`EarlyDecode`) and the scratch.
+        The close (:meth:`depth_from_time_map`) keeps each of them only where its result
+        is exactly its own.
+        """
+        c = self.config
+        early = partial.early
+        if early is not None and (early.config is not c or self._scratch_owner is not early):
+            early = partial.early = None        # reconfigured, or the scratch reused since
+        if self.backend != 'numba' or not self.field_rows_in_decode \
+                or (partial.block, partial.row_step) != (c.latency_block_px, c.latency_step):
+            return
+        start = early.frontier if early is not None else 0
+        settled_block_rows = partial.voted_rows // c.latency_block_px \
+            - self.EARLY_MARGIN_BLOCK_ROWS
+        limit = int(np.searchsorted(self._row_taps[1], settled_block_rows, side='left'))
+        if limit - start < self.EARLY_BAND_ROWS:
+            return
+        t0 = time.perf_counter()
+        prior = self.prior_for(1.0)
+        lo, hi = self._row_taps
+        window = (max(int(lo[start]) - self.EARLY_CONTEXT_BLOCK_ROWS, 0),
+                  partial.voted_rows // c.latency_block_px)
+        field_ = self.latency_field(partial.time_us, 0.0, 1.0, partial.votes_so_far,
+                                    block_rows=window)
+        if not self._decode_in_kernel(field_, prior):
+            return
+        if early is None:
+            early = partial.early = EarlyDecode(self.geometry.shape, c, prior,
+                                                partial.changed_rows)
+        mask = np.zeros(self.geometry.height, np.uint8)
+        mask[start:limit] = 1
+        self._decode(partial.time_us, field_, prior, early, mask, window[0])
+        inverse = field_.filled_inverse if field_.corrects_distance else None
+        early.bands.append((window[0], field_.filled_us.copy(),
+                            None if inverse is None else inverse.copy()))
+        early.band_of_row[start:limit] = len(early.bands) - 1
+        early.frontier = limit
+        self._scratch_owner = early
+        early.ms += 1e3 * (time.perf_counter() - t0)
+
+    def _rows_to_redo(self, early, field_, tmap):
+        """(H,) uint8: 1 for the rows the close decodes, 0 for the early rows it keeps.
+
+        An early row is kept when no later event changed its time-map row and every pixel
+        of it with a time has the same four field blocks (its bilinear taps) as the
+        close's field, bit for bit: a pixel without a time decodes to none whatever its
+        field. (Missing blocks — an ROI, the sky — are filled from far neighbours, so a
+        band's partial grid often differs there while no pixel with a time reads them.)
+        """
+        redo = np.ones(self.geometry.height, np.uint8)
+        lo, hi = self._row_taps
+        x0, x1 = self._column_taps
+        correct = field_.corrects_distance
+        unchanged = early.changed_rows == 0
+        nby = field_.filled_us.shape[0]
+        for band, (start, filled_us, filled_inverse) in enumerate(early.bands):
+            if correct != (filled_inverse is not None):
+                continue
+            rows = slice(start, start + filled_us.shape[0])
+            same = np.zeros((nby, filled_us.shape[1]), bool)  # (the band's block rows)
+            same[rows] = _equal_bits(filled_us, field_.filled_us[rows])
+            if correct:
+                same[rows] &= _equal_bits(filled_inverse, field_.filled_inverse[rows])
+            mine = (early.band_of_row == band) & unchanged
+            whole = same.all(axis=1)
+            keep = mine & whole[lo] & whole[hi]
+            redo[keep] = 0
+            check = np.flatnonzero(mine & ~keep)
+            if check.size:
+                pair = same[lo[check]] & same[hi[check]]        # (rows, nbx)
+                exact = pair[:, x0] & pair[:, x1]               # (rows, W)
+                ok = np.all(exact | ~np.isfinite(tmap[check]), axis=1)
+                redo[check[ok]] = 0
+        return redo
 
     def _floor_on(self, prior):
         return bool(self.config.pixel_floor and prior.has_law)

@@ -12,8 +12,10 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   (``evspec_depth.conversions``);
 - ``at_close_median_ms`` / ``at_close_p95_ms``: what is left when a scan closes when the
   time map and the latency votes are built per 1 ms packet while it arrives (as
-  ``DepthStream`` / depth_node do); ``per_packet_ms_per_scan``: those updates, summed
-  over the scan's packets;
+  ``DepthStream`` / depth_node do) and the rows whose latency field is settled are
+  decoded in bands as they complete (``decode_while_arriving``; off with
+  ``--no-decode-while-arriving``); ``per_packet_ms_per_scan``: that work, summed over
+  the scan's packets;
 - ``stages_median_ms``: the pipeline's stages;
 - ``latency_ms`` / ``latency_p95_ms`` (unless ``--no-latency``): driver_node (virtual rig,
   real time) in its own process (``--one-process``: in this one) and depth_node + the
@@ -78,6 +80,10 @@ def build_parser():
                              'EventsExecutor)')
     parser.add_argument('--bag-frames', type=int, default=60,
                         help='live part with --live-source bag: scans recorded (looped)')
+    parser.add_argument('--no-decode-while-arriving', action='store_true',
+                        help='decode every row at the scan close, offline and in the live '
+                             'node (the default decodes settled rows while a per-packet '
+                             'scan arrives: the same depth, less work at the close)')
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
     parser.add_argument('--default-malloc', action='store_true',
                         help="keep glibc's mmap / trim thresholds (freed megabyte buffers go "
@@ -189,7 +195,7 @@ def node_overrides(config):
 
 def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                  packet_time_us=1000, config=None, source='sim', bag_frames=60, seed=0,
-                 domain_id=None, executor='single'):
+                 domain_id=None, executor='single', decode_while_arriving=True):
     """Receive − stamp of depth/image: driver_node in its own process (as a user runs it).
 
     depth_node and the measuring subscriber share this process; with ``separate_driver``
@@ -199,14 +205,16 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
     scan end → depth image as with the virtual rig, without its simulation competing for
     the CPU. ``domain_id``: the private ROS domain (default: from
     the process id); ``executor``: what depth_node spins on (``single``, as ``ros2 run``
-    does; ``events``: rclpy's experimental EventsExecutor).
+    does; ``events``: rclpy's experimental EventsExecutor); ``decode_while_arriving``:
+    depth_node's parameter of that name.
     """
     if source == 'bag':
         import tempfile
         with tempfile.TemporaryDirectory(prefix='depth_bench_') as tmp:
             bag = record_bag(scene, distance_m, bag_frames, seed, tmp)
             out = live_latency(scene, distance_m, seconds, rate, True, packet_time_us,
-                               config, source=bag, domain_id=domain_id, executor=executor)
+                               config, source=bag, domain_id=domain_id, executor=executor,
+                               decode_while_arriving=decode_while_arriving)
         out.update(live_source='bag', bag_frames=int(bag_frames))
         return out
     bag_path = None if source == 'sim' else source
@@ -246,7 +254,8 @@ def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,
                 Parameter('scene_distance_m', value=distance_m),
                 Parameter('rate', value=float(rate)),
                 Parameter('packet_time_us', value=int(packet_time_us))])
-        depth = DepthNode(context=context, parameter_overrides=node_overrides(config))
+        depth = DepthNode(context=context, parameter_overrides=node_overrides(config) + [
+            Parameter('decode_while_arriving', value=bool(decode_while_arriving))])
         client = Node('depth_bench_client', context=context)
         memory.freeze_startup_objects()     # as run_node does once the node is built
         nodes = [n for n in (driver, depth) if n is not None]
@@ -357,6 +366,7 @@ def main(argv=None):
     try:
         from evspec_depth.core.pipeline import DepthEstimator
         estimator = DepthEstimator(args.calib, depth_config(args))
+        estimator.decode_while_arriving = not args.no_decode_while_arriving
         estimator.warm_up()     # every kernel loaded, as depth_node does before its first scan
         scans = simulate(args.calib, args.scene, args.distance_m, args.frames + args.warmup,
                          args.seed)
@@ -364,6 +374,7 @@ def main(argv=None):
         payload = bench_scans(estimator, scans, args.warmup, args.repeats)
         payload.update(scene=args.scene, distance_m=args.distance_m,
                        backend=estimator.backend, retained_freed_memory=retained,
+                       decode_while_arriving=estimator.decode_while_arriving,
                        cpu_count=os.cpu_count(),
                        load_average=list(os.getloadavg()))
         if not args.no_latency:
@@ -374,7 +385,8 @@ def main(argv=None):
                                         not args.one_process, args.packet_time_us,
                                         estimator.config, args.live_source,
                                         args.bag_frames, args.seed,
-                                        executor=args.executor))
+                                        executor=args.executor,
+                                        decode_while_arriving=estimator.decode_while_arriving))
     except (ValueError, OSError) as error:
         return fail('depth_bench', str(error))
     print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth '

@@ -1,0 +1,174 @@
+"""The rows decoded while a scan arrives (``DepthEstimator.decode_while_arriving``).
+
+Every test compares the per-packet path with the whole scan's depth bit for bit: the early
+rows may only ever save time at the close, never change a pixel.
+"""
+
+import numpy as np
+import pytest
+
+from evspec_depth.core import pipeline
+from evspec_depth.core.pipeline import DepthEstimator
+
+
+@pytest.fixture
+def plane_scan(calib, plane_frames):
+    """Return ``(estimator, events, origin_us)`` of the second plane frame (numba only)."""
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable: only the numba path decodes early')
+    frames, _ = plane_frames
+    f = frames[1]
+    return DepthEstimator(calib), f.events, int(f.triggers['t'][0])
+
+
+def _packets(events, packet_us=1000):
+    t_rel = events['t'] - events['t'][0]
+    cuts = np.searchsorted(t_rel, np.arange(packet_us, int(t_rel[-1]) + packet_us,
+                                            packet_us))
+    return np.split(events, cuts)
+
+
+def _partial(est, events, origin):
+    partial = est.open_time_map(origin)
+    for chunk in _packets(events):
+        partial.add(chunk)
+    return partial
+
+
+def _assert_same(result, reference):
+    np.testing.assert_array_equal(result.depth, reference.depth)
+    np.testing.assert_array_equal(result.line, reference.line)
+    np.testing.assert_array_equal(result.line_integer, reference.line_integer)
+    reference_stats = {k: v for k, v in reference.stats.items()}
+    assert result.stats == reference_stats
+
+
+def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_scan,
+                                                                        monkeypatch):
+    est, events, origin = plane_scan
+    reference = est.depth_from_events(events, origin)
+    partial = _partial(est, events, origin)
+    early = partial.early
+    assert early is not None and len(early.bands) >= 2
+    assert early.rows >= 0.6 * est.geometry.height      # rows past the scan's end wait
+    result = est.depth_from_partial(partial)
+    _assert_same(result, reference)
+    assert result.early_rows == early.rows       # nothing changed since: all kept
+    assert result.ms['decode_early'] > 0
+    monkeypatch.setattr(DepthEstimator, 'decode_while_arriving', False)
+    off = _partial(est, events, origin)
+    assert off.early is None
+    plain = est.depth_from_partial(off)
+    _assert_same(plain, reference)
+    assert plain.early_rows == 0
+
+
+def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
+    est, events, origin = plane_scan
+    partial = _partial(est, events, origin)
+    early = partial.early
+    # a pixel of an early row fires 5 µs earlier after its row was decoded, a pixel of
+    # another (outside the plane's ROI: no time yet) gets its first event
+    first = partial.time_us
+    early_rows = early.band_of_row >= 0
+    lit = np.argwhere(np.isfinite(first) & early_rows[:, None])
+    dark = np.argwhere(~np.isfinite(first) & early_rows[:, None])
+    (v0, u0), (v1, u1) = lit[len(lit) // 2], dark[-1]
+    late = events[:2].copy()
+    late['x'], late['y'], late['p'] = [u0, u1], [v0, v1], 1
+    late['t'] = [origin + int(first[v0, u0]) - 5, events['t'][-1]]
+    partial.add(late)
+    assert partial.changed_rows[v0] and partial.changed_rows[v1]
+    result = est.depth_from_partial(partial)
+    reference = est.depth_from_events(np.concatenate([events, late]), origin)
+    _assert_same(result, reference)
+    assert 0 < result.early_rows <= early.rows - 2
+
+
+def test_a_band_decoded_with_a_field_the_close_does_not_find_is_decoded_again(
+        plane_scan, monkeypatch):
+    """Rows decoded with a wrong field (2 µs off in one block row) are redone, not kept."""
+    est, events, origin = plane_scan
+    reference = est.depth_from_events(events, origin)
+    true_field = DepthEstimator.latency_field
+    block_row = 8
+
+    def skewed(self, *args, **kwargs):
+        field_ = true_field(self, *args, **kwargs)
+        start = (kwargs.get('block_rows') or (0, 0))[0]
+        if kwargs.get('block_rows') and start <= block_row < \
+                start + field_.filled_us.shape[0]:
+            field_.filled_us[block_row - start] += 2.0
+        return field_
+
+    monkeypatch.setattr(DepthEstimator, 'latency_field', skewed)
+    partial = _partial(est, events, origin)
+    monkeypatch.setattr(DepthEstimator, 'latency_field', true_field)
+    result = est.depth_from_partial(partial)
+    _assert_same(result, reference)
+    lo, hi = est._row_taps
+    touched = np.count_nonzero((partial.early.band_of_row >= 0)
+                               & ((lo == block_row) | (hi == block_row)))
+    assert touched > 0 and result.early_rows == partial.early.rows - touched
+
+
+def test_early_rows_are_dropped_when_the_scratch_or_the_prior_changed(plane_scan, calib,
+                                                                      plane_frames):
+    est, events, origin = plane_scan
+    # another scan's depth in between overwrites the scratch the early rows left there
+    partial = _partial(est, events, origin)
+    frames, _ = plane_frames
+    est.depth_from_events(frames[0].events, int(frames[0].triggers['t'][0]))
+    result = est.depth_from_partial(partial)
+    _assert_same(result, est.depth_from_events(events, origin))
+    assert result.early_rows == 0
+    # the projector's power at the close is not the one the rows were decoded with
+    partial = _partial(est, events, origin)
+    result = est.depth_from_partial(partial, power=0.5)
+    _assert_same(result, est.depth_from_events(events, origin, power=0.5))
+    assert result.early_rows == 0
+    # reconfigured between the packets: the next band starts over with the new config
+    partial = est.open_time_map(origin)
+    packets = _packets(events)
+    for chunk in packets[:9]:
+        partial.add(chunk)
+    est.reconfigure(est.config.with_changes(min_support=2))
+    for chunk in packets[9:]:
+        partial.add(chunk)
+    assert partial.early is None or partial.early.config is est.config
+    result = est.depth_from_partial(partial)
+    _assert_same(result, est.depth_from_events(events, origin))
+
+
+def test_a_layered_scene_decodes_early_as_it_would_at_the_close(calib):
+    """The branch at 1 m (layers, envelope moves, the floor): the same depth."""
+    from evspec_depth.core.backend import numba_kernels
+    from evspec_driver.core.virtual_rig import VirtualRig
+    if numba_kernels() is None:
+        pytest.skip('numba not importable: only the numba path decodes early')
+    rig = VirtualRig('branch', calib, seed=3, scene_params={'distance_m': 1.0},
+                     encode=False)
+    rig.frame()
+    frame = rig.frame()
+    est = DepthEstimator(calib)
+    origin = int(frame.triggers['t'][0])
+    reference = est.depth_from_events(frame.events, origin)
+    assert reference.stats['layer_blocks'] and reference.stats['envelope_moved']
+    result = est.depth_from_partial(_partial(est, frame.events, origin))
+    _assert_same(result, reference)
+    assert result.early_rows > 0
+
+
+def test_the_band_policy_leaves_rows_without_settled_taps_to_the_close(plane_scan):
+    est, events, origin = plane_scan
+    partial = est.open_time_map(origin)
+    block = est.config.latency_block_px
+    lo, hi = est._row_taps
+    for chunk in _packets(events):
+        partial.add(chunk)
+        if partial.early is not None:
+            decoded = np.flatnonzero(partial.early.band_of_row >= 0)
+            settled = partial.voted_rows // block - est.EARLY_MARGIN_BLOCK_ROWS
+            assert hi[decoded].max() < settled
+    assert isinstance(partial.early, pipeline.EarlyDecode)
