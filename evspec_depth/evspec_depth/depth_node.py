@@ -62,6 +62,7 @@ THROTTLE_S = 5.0
 INTAKE_PACKETS = 4000             # 4 s of 1 ms packets
 INTAKE_EVENTS = 16_000_000        # decoded events waiting (≈ 0.8 s at 20 Mev/s, 208 MB)
 SKIP_BACKLOG_PACKETS = 12         # a scan with this much newer data waiting is skipped
+EARLY_BACKLOG_PACKETS = 2         # more waiting: the open scan's early rows wait too
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,10 @@ class DepthNode(Node):
         self.decoder = PacketDecoder(self.width, self.height)
         self.readout = ReadoutMonitor(self.node_config.readout_limit_mev_s)
         self.geometry = self.stream.estimator.geometry
-        self.stream.estimator.decode_while_arriving = self.node_config.decode_while_arriving
+        # the rows decoded while a scan arrives (DepthEstimator.decode_while_arriving):
+        # deferred while packets wait, so that a busy worker does not add work per packet
+        self._early_wanted = self.node_config.decode_while_arriving
+        self.stream.estimator.decode_while_arriving = self._early_wanted
         load_kernels(self.stream.estimator, self.readout)
         self.frame_id = self.node_config.frame_id or cam.frame_id or \
             'evspec_camera_optical_frame'
@@ -411,6 +415,10 @@ class DepthNode(Node):
         if jumped:
             self._reset('node time jumped back (bag loop?)')
         token = _Token(header, received, after_loss)
+        early = self._early_wanted and len(self._intake) <= EARLY_BACKLOG_PACKETS
+        if self._early_wanted and not early:
+            self.counters['early_deferred'] += 1
+        self.stream.estimator.decode_while_arriving = early
         with self._stream_lock:
             scans, reset = self.stream.push(events, triggers, token)
             if self.node_config.skip_when_behind and \
@@ -613,7 +621,7 @@ class DepthNode(Node):
         for key in ('packets', 'lost_packets', 'bad_packets', 'geometry_mismatch',
                     'dropped_packets', 'dropped_scans', 'empty_scans', 'resets',
                     'processing_errors', 'camera_info_mismatch', 'bad_rgb',
-                    'incremental_dropped', 'incomplete_scans'):
+                    'incremental_dropped', 'early_deferred', 'incomplete_scans'):
             values[key] = self.counters[key]
         with self._stream_lock:
             values.update({f'scans_{k}': v for k, v in self.stream.assembler.counters.items()})

@@ -1,6 +1,7 @@
 """depth_node in-process: driver_node's virtual rig (plane) → depth/image, points, info."""
 
 import numpy as np
+import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -312,3 +313,51 @@ def test_a_saturated_readout_is_reported_in_the_diagnostics(ros, monkeypatch):
     assert values['readout_saturated_runs'] == '1' and values['readout_longest_busy_us'] == '2000'
     assert status.level == DiagnosticStatus.WARN
     assert published[0].status[0].level == DiagnosticStatus.OK
+
+
+@pytest.mark.parametrize('mode', ['in_time', 'behind', 'off'])
+def test_rows_decoded_while_a_scan_arrives_wait_while_packets_queue(ros, plane_frames,
+                                                                    mode):
+    """The early rows run only while at most EARLY_BACKLOG_PACKETS packets wait.
+
+    Packets ingested one by one as they come (``in_time``) decode the scan's settled rows
+    early; ingested six packets behind (``behind``: the per-packet map is kept, up to
+    SKIP_BACKLOG_PACKETS) they defer it (counted in ``early_deferred``) until the queue
+    drains; ``decode_while_arriving`` false: never.
+    """
+    from evspec_depth import depth_node as module
+    from evspec_driver.core.packets import EventPacketizer
+    frames, _ = plane_frames
+    depth = ros.add(DepthNode(context=ros.context, parameter_overrides=[
+        Parameter('decode_while_arriving', value=mode != 'off')]))
+    depth._stop.set()
+    depth._worker.join(5.0)
+    packetizer = EventPacketizer(1000, 200000, 640, 480)
+    payloads = []
+    for frame in frames:
+        payloads += [c.payload for c in packetizer.feed(frame.events, frame.triggers)]
+
+    def ingest_one():
+        packet = depth._intake.popleft()
+        depth._intake_events -= packet[0].size
+        depth._ingest(*packet)
+
+    lag = 6 if mode == 'behind' else 0
+    assert module.EARLY_BACKLOG_PACKETS < lag < module.SKIP_BACKLOG_PACKETS or not lag
+    for seq, payload in enumerate(payloads):
+        depth._on_events(_packet(payload, seq=seq))
+        while len(depth._intake) > lag:
+            ingest_one()
+    while depth._intake:
+        ingest_one()
+    scan = depth._queue[0]
+    assert scan.partial is not None
+    if mode == 'in_time':
+        assert depth.counters['early_deferred'] == 0
+        assert scan.partial.early is not None and scan.partial.early.rows > 100
+    elif mode == 'behind':
+        assert depth.counters['early_deferred'] > len(payloads) // 2
+        assert scan.partial.early is None       # its packets all came with 6 waiting
+    else:
+        assert depth.counters['early_deferred'] == 0 and scan.partial.early is None
+    assert depth._early_wanted is (mode != 'off')
