@@ -299,8 +299,8 @@ def _iou(observer, truth_labels):
 def _node_figures(observer):
     keys = {'evspec_depth': ('scans', 'scans_per_s', 'fill_rate', 'processing_ms_median',
                              'processing_ms_p95', 'latency_ms_median', 'latency_ms_p95',
-                             'dropped_scans', 'lost_packets', 'bad_packets', 'empty_scans',
-                             'resets'),
+                             'dropped_scans', 'incomplete_scans', 'lost_packets',
+                             'bad_packets', 'empty_scans', 'early_deferred', 'resets'),
             'evspec_spectral': ('cubes', 'replay_sweeps', 'sweeps_ok', 'sweeps_failed',
                                 'lost_packets', 'bad_packets', 'last_result'),
             'evspec_segmentation': ('paired', 'published', 'latency_ms', 'segments',
@@ -398,7 +398,13 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         # replay loses nothing it can keep: on one loaded core the sweep's flood flashes
         # (18 Mev/s) left the spectral node > 500 packets behind (669 lost, IoU leaf 0)
         spectral['events_history'] = 2000
-    depth = {} if live else {'skip_when_behind': False, 'events_history': 1000}
+    # live, best-effort DDS on a loaded machine loses packets now and then (a CI run: 160
+    # of ~15 000, one scan half empty, and it was the last one written out): publish only
+    # whole scans there (the node counts the rest in incomplete_scans / dropped_scans)
+    if live:
+        depth = {'drop_incomplete_scans': True}
+    else:
+        depth = {'skip_when_behind': False, 'events_history': 1000}
     nodes = {'depth_node': depth, 'spectral_node': spectral}
     if not chart:
         # the canopy's brightest surfaces at the 638 nm scan laser: bark 12.5 %, the far
