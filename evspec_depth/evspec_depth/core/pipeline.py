@@ -270,11 +270,12 @@ class EarlyDecode:
     ``band_of_row`` (H,) int16: the band that decoded each row (-1 = none); ``bands``: per
     band its first block row and the filled block grids of the field it used, ``(start,
     filled_us, filled_inverse or None)`` (rows, nbx) float64 from block row ``start``,
-    which the close compares bit for bit with the same rows of its own field
-    (a row is kept when the block rows of both its field taps are equal and no later
-    event changed its time-map row: then its decode is the close's own); ``config`` /
-    ``prior``: what it was decoded with; ``frontier``: the next row to decode; ``ms``:
-    time spent.
+    which the close compares bit for bit with the same rows of its own field (a row is
+    kept when no later event changed its time-map row and each of its pixels with a time
+    has the same four field blocks: then its decode is the close's own,
+    :meth:`DepthEstimator._rows_to_redo`); ``config`` / ``prior``: what it was decoded
+    with; ``changed_rows``: the partial map's; ``frontier``: the next row to decode;
+    ``ms``: time spent.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
@@ -745,8 +746,8 @@ class DepthEstimator:
             return
         t0 = time.perf_counter()
         prior = self.prior_for(1.0)
-        lo, hi = self._row_taps
-        window = (max(int(lo[start]) - self.EARLY_CONTEXT_BLOCK_ROWS, 0),
+        first_tap = int(self._row_taps[0][start])
+        window = (max(first_tap - self.EARLY_CONTEXT_BLOCK_ROWS, 0),
                   partial.voted_rows // c.latency_block_px)
         field_ = self.latency_field(partial.time_us, 0.0, 1.0, partial.votes_so_far,
                                     block_rows=window)
