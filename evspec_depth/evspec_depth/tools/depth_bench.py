@@ -389,7 +389,11 @@ def main(argv=None):
                                         decode_while_arriving=estimator.decode_while_arriving))
     except (ValueError, OSError) as error:
         return fail('depth_bench', str(error))
-    print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median, decode+depth '
+    close = payload['at_close_median_ms']
+    at_close = '' if close is None else (
+        f' (at scan close {close:.2f} ms after {payload["per_packet_ms_per_scan"]:.2f} ms '
+        'per scan while it arrived)')
+    print(f'depth_bench: depth {payload["median_ms"]:.2f} ms median{at_close}, decode+depth '
           f'{payload["with_decode_median_ms"]:.2f} ms (+ messages '
           f'{payload["with_messages_median_ms"]:.2f} ms), {payload["events_per_scan"]} '
           'events per scan')
