@@ -134,9 +134,8 @@ class DepthNode(Node):
         self.readout = ReadoutMonitor(self.node_config.readout_limit_mev_s)
         self.geometry = self.stream.estimator.geometry
         # the rows decoded while a scan arrives (DepthEstimator.decode_while_arriving):
-        # deferred while packets wait, so that a busy worker does not add work per packet
-        self._early_wanted = self.node_config.decode_while_arriving
-        self.stream.estimator.decode_while_arriving = self._early_wanted
+        # _ingest defers them while packets wait, so a busy worker adds no work per packet
+        self.stream.estimator.decode_while_arriving = self.node_config.decode_while_arriving
         load_kernels(self.stream.estimator, self.readout)
         self.frame_id = self.node_config.frame_id or cam.frame_id or \
             'evspec_camera_optical_frame'
@@ -415,8 +414,9 @@ class DepthNode(Node):
         if jumped:
             self._reset('node time jumped back (bag loop?)')
         token = _Token(header, received, after_loss)
-        early = self._early_wanted and len(self._intake) <= EARLY_BACKLOG_PACKETS
-        if self._early_wanted and not early:
+        wanted = self.node_config.decode_while_arriving
+        early = wanted and len(self._intake) <= EARLY_BACKLOG_PACKETS
+        if wanted and not early:
             self.counters['early_deferred'] += 1
         self.stream.estimator.decode_while_arriving = early
         with self._stream_lock:

@@ -40,8 +40,7 @@ def _assert_same(result, reference):
     np.testing.assert_array_equal(result.depth, reference.depth)
     np.testing.assert_array_equal(result.line, reference.line)
     np.testing.assert_array_equal(result.line_integer, reference.line_integer)
-    reference_stats = {k: v for k, v in reference.stats.items()}
-    assert result.stats == reference_stats
+    assert result.stats == reference.stats
 
 
 def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_scan,

@@ -360,4 +360,4 @@ def test_rows_decoded_while_a_scan_arrives_wait_while_packets_queue(ros, plane_f
         assert scan.partial.early is None       # its packets all came with 6 waiting
     else:
         assert depth.counters['early_deferred'] == 0 and scan.partial.early is None
-    assert depth._early_wanted is (mode != 'off')
+    assert depth.node_config.decode_while_arriving is (mode != 'off')

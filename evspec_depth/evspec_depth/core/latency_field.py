@@ -124,22 +124,21 @@ class LatencyField:
         self._pixel_us = None
         self._inverse = None
 
+    def _upsampled(self, grid):
+        return upsample_blocks(grid, self.shape, self.block, self._backend)
+
     @property
     def pixel_us(self):
         """Return the latency per pixel (H, W) float32 [µs] (upsampled on first use)."""
         if self._pixel_us is None:
-            self._pixel_us = upsample_blocks(self.filled_us, self.shape, self.block,
-                                             self._backend)
+            self._pixel_us = self._upsampled(self.filled_us)
         return self._pixel_us
 
     @property
     def inverse_reflectance(self):
         """Return ``1/q`` per pixel (H, W) float32 [1/m²], or None (upsampled on first use)."""
-        if self.filled_inverse is None:
-            return None
-        if self._inverse is None:
-            self._inverse = upsample_blocks(self.filled_inverse, self.shape, self.block,
-                                            self._backend)
+        if self._inverse is None and self.filled_inverse is not None:
+            self._inverse = self._upsampled(self.filled_inverse)
         return self._inverse
 
     @property

@@ -702,7 +702,8 @@ class DepthEstimator:
 
     decode_while_arriving = True
     """Decode the rows of a per-packet scan in bands while it arrives (False: all at the
-    close; the same result, tests compare both)."""
+    close; the same result, tests compare both). Read at every packet: depth_node turns it
+    off while packets queue (``EARLY_BACKLOG_PACKETS``)."""
 
     EARLY_BAND_ROWS = 128
     """Rows an early decode waits for before it runs: each run resolves the block rows
@@ -745,7 +746,7 @@ class DepthEstimator:
         if limit - start < self.EARLY_BAND_ROWS:
             return
         t0 = time.perf_counter()
-        prior = self.prior_for(1.0)
+        prior = self.prior            # full power: the close drops the rows at another
         first_tap = int(self._row_taps[0][start])
         window = (max(first_tap - self.EARLY_CONTEXT_BLOCK_ROWS, 0),
                   partial.voted_rows // c.latency_block_px)
