@@ -173,6 +173,9 @@ class DepthNode(Node):
                                  latched_qos(1))
         self.create_subscription(Image, 'spectral/rgb', self._on_rgb, reliable_qos(1))
         self.add_on_set_parameters_callback(self._validate_parameters)
+        # Ctrl-C shuts the context down before destroy_node: stop the worker then, so it
+        # does not go on publishing into an invalid context while the node is torn down
+        self.context.on_shutdown(self._stop_worker)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_timer(1.0, self._publish_diagnostics)
         self._worker = threading.Thread(target=self._work, name='depth_worker', daemon=True)
@@ -561,6 +564,8 @@ class DepthNode(Node):
         if result is None:
             self.counters['empty_scans'] += 1
             return
+        if self._stop.is_set():
+            return      # shut down while it was computed: the context is gone
         token = scan.tokens[-1] if scan.tokens else None
         header = self._output_header(token)
         # the image first: cloud building must not delay it
@@ -634,10 +639,13 @@ class DepthNode(Node):
         message = 'running' if scans else 'waiting for scans'
         self._diagnostics_pub.publish(diagnostic_array(self, 'depth', level, message, values))
 
-    def destroy_node(self):
+    def _stop_worker(self):
         self._stop.set()
         with self._queue_ready:
             self._queue_ready.notify_all()
+
+    def destroy_node(self):
+        self._stop_worker()
         if self._worker.is_alive():
             self._worker.join(2.0)
         return super().destroy_node()

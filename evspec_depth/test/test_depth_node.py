@@ -361,3 +361,18 @@ def test_rows_decoded_while_a_scan_arrives_wait_while_packets_queue(ros, plane_f
     else:
         assert depth.counters['early_deferred'] == 0 and scan.partial.early is None
     assert depth.node_config.decode_while_arriving is (mode != 'off')
+
+
+def test_the_worker_stops_when_the_context_shuts_down(ros_domain_id):
+    """Ctrl-C shuts the context down before destroy_node: the worker stops right then."""
+    import rclpy
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(ros_domain_id))
+    depth = DepthNode(context=context)
+    try:
+        assert depth._worker.is_alive()
+        context.try_shutdown()
+        depth._worker.join(5.0)
+        assert depth._stop.is_set() and not depth._worker.is_alive()
+    finally:
+        depth.destroy_node()
