@@ -1324,6 +1324,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     rows_up = np.empty(span)
     alive = np.empty(span)
     line_row = np.empty(width, np.float32)
+    run_row = np.empty(width, np.int32)
     centre32 = np.float32(line_centre)
     inv_focal32 = np.float32(inv_focal)
     alpha32 = np.float32(alpha)
@@ -1332,16 +1333,20 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     max_d32 = _float32_at_most(max_depth)
     for r in range(height + lag):
         if r < height:
+            # the runs' starts in a local row, then stored: read and written in one (H, W)
+            # array, LLVM cannot rule out the rows overlapping and keeps the loop scalar
             if r == 0:
                 for u in range(width):
-                    run_start[0, u] = 0
+                    run_row[u] = 0
             else:
                 for u in range(width):
                     k = line[r, u]
                     kp = line[r - 1, u]
                     d = k - kp
                     same = (k >= 0) & (kp >= 0) & (d <= jump) & (d >= -jump)
-                    run_start[r, u] = run_start[r - 1, u] if same else r
+                    run_row[u] = run_row[u] if same else r
+            for u in range(width):
+                run_start[r, u] = run_row[u]
             if refine:
                 if r >= full:
                     for u in range(width):
