@@ -173,8 +173,9 @@ class DepthNode(Node):
                                  latched_qos(1))
         self.create_subscription(Image, 'spectral/rgb', self._on_rgb, reliable_qos(1))
         self.add_on_set_parameters_callback(self._validate_parameters)
-        # Ctrl-C shuts the context down before destroy_node: stop the worker then, so it
-        # does not go on publishing into an invalid context while the node is torn down
+        # a context shut down before destroy_node (an rclpy.shutdown elsewhere in the
+        # process; run_node destroys the node first): stop the worker then, so it does not
+        # go on publishing into an invalid context
         self.context.on_shutdown(self._stop_worker)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_timer(1.0, self._publish_diagnostics)

@@ -364,7 +364,7 @@ def test_rows_decoded_while_a_scan_arrives_wait_while_packets_queue(ros, plane_f
 
 
 def test_the_worker_stops_when_the_context_shuts_down(ros_domain_id):
-    """Ctrl-C shuts the context down before destroy_node: the worker stops right then."""
+    """A context shut down before destroy_node (rclpy.shutdown elsewhere): the worker stops."""
     import rclpy
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=int(ros_domain_id))

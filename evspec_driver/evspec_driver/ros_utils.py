@@ -6,7 +6,6 @@ This is ROS code: it lives outside ``core`` on purpose.
 import faulthandler
 import signal
 import sys
-import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -16,6 +15,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
+from rclpy.signals import SignalHandlerOptions
 
 from evspec_driver.core.memory import freeze_startup_objects, retain_freed_memory
 
@@ -101,26 +101,26 @@ def diagnostic_array(node, name, level, message, values=None, hardware_id='evspe
     return array
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+SPIN_POLL_S = 0.1
+"""How often :func:`run_node`'s loop looks at the stop a signal asked for [s]: Ctrl-C ends a
+node within it (a signal's Python handler runs only once the executor's wait returns)."""
 
 
-def _still_ok(settle_s=1.0):
-    """Tell whether rclpy's context is still up (False when a SIGINT lands while asking).
+class _StopRequest:
+    """SIGINT / SIGTERM handler: the first asks the main loop to stop, a second interrupts.
 
-    rclpy's SIGINT handler shuts the contexts down from its own thread, after the
-    KeyboardInterrupt has already surfaced here: the context gets ``settle_s`` to go down
-    (a mid-take interrupt under load read "still ok" otherwise: exit 1 instead of 0).
+    Nothing is raised at the first signal, so it cannot land inside rclpy's C++ code (a
+    KeyboardInterrupt during a message take surfaced as pybind11's "Unable to convert call
+    argument" RuntimeError); a second one (a teardown that hangs) raises KeyboardInterrupt.
     """
-    deadline = time.monotonic() + settle_s
-    try:
-        while rclpy.ok():
-            if time.monotonic() >= deadline:
-                return True
-            time.sleep(0.02)
-        return False
-    except KeyboardInterrupt:
-        return False
+
+    def __init__(self):
+        self.requested = False
+
+    def __call__(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
 
 
 EXECUTORS = ('single', 'events')
@@ -150,19 +150,26 @@ def run_node(node_factory, args=None, program=None):
     A configuration error while constructing the node (a ``ValueError`` such as a bad
     parameter, calibration or file, or an ``OSError`` such as a missing file) ends the
     program with exit code 2 and one line on stderr naming the problem, not a traceback.
+
+    Teardown runs in this thread in a fixed order — stop spinning, ``destroy_node``,
+    ``rclpy.try_shutdown`` — with the context up until the node is gone. rclpy's own
+    signal handler is not installed: it shuts the context down from a thread of its own
+    while this one, woken by the same signal, already destroys the node's publishers (the
+    node then died in ``Publisher.destroy`` (SIGSEGV) or ``destroy_when_not_in_use``
+    (SIGABRT): 2 of 5 fresh-clone CI runs in session 17). Here SIGINT and SIGTERM only
+    ask the loop to stop (:class:`_StopRequest`), within ``SPIN_POLL_S``; a signal while
+    the node is being built takes effect once it is built.
     """
     # A crash in native code (DDS, OpenCV, numba) prints every thread's Python stack.
     faulthandler.enable()
     # per-scan megabyte buffers reuse freed heap instead of faulting in fresh pages
     retain_freed_memory()
-    rclpy.init(args=args)
-    # The executor exists before the node logs "ready": a Ctrl-C right after "ready" that
-    # landed inside rclpy.spin's lazy executor construction left a half-built executor
-    # whose finaliser crashed the process (SIGSEGV, 2 in 25 runs of the start/stop test).
+    stop = _StopRequest()
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     executor = SingleThreadedExecutor()
     node = None
-    # SIGTERM (e.g. from a process supervisor) ends the spin like Ctrl-C does.
-    signal.signal(signal.SIGTERM, _interrupt)
     try:
         try:
             node = node_factory()
@@ -172,20 +179,15 @@ def run_node(node_factory, args=None, program=None):
         # start-up's objects out of the collector's full passes (no 100 ms stall mid-scan)
         freeze_startup_objects()
         executor.add_node(node)
-        executor.spin()
+        while not stop.requested and rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except RCLError:
-        # SIGINT between the node's construction and the spin shuts the context down
-        # before the executor starts: rcl then refuses the spin — a shutdown, not a bug
-        if _still_ok():
-            raise
-    except RuntimeError:
-        # SIGINT landing inside rclpy's C++ take of a message: rclpy's handler shuts the
-        # context down and pybind11 turns the KeyboardInterrupt raised mid-conversion into
-        # "RuntimeError: Unable to convert call argument '0' to Python object" (seen once
-        # in `make demo` with depth_node under a full-rate live stream) — a shutdown too
-        if _still_ok():
+    except (RCLError, RuntimeError):
+        # after a stop request (a second signal inside rclpy's C++ code surfaces as a
+        # RuntimeError) or an rclpy.shutdown elsewhere in the process: a shutdown; with
+        # the context up and no signal: a bug, raised
+        if rclpy.ok() and not stop.requested:
             raise
     finally:
         executor.shutdown()
