@@ -232,7 +232,7 @@ def test_fused_refine_and_finish_agrees_with_the_numpy_stages(calib, refine):
     staged = DepthEstimator(calib, config.with_changes(backend='numpy'))
     for seed in range(2):
         line = _noisy_ramp_lines(seed)
-        got_line, got_depth, got_rejected, got_valid, got_decoded = \
+        got_line, got_depth, got_rejected, got_valid, got_decoded, _ = \
             fused.refine_finish(line, 1)
         fit = ln.refine_lines(line, 5, 3, 0.75, 'numpy') if refine else None
         want_line, want_depth, want_rejected = staged.finalize(line, fit, 1)
@@ -287,11 +287,43 @@ def test_fused_refine_fits_clipped_windows_as_the_staged_kernels(calib, hole_fra
     dense = _clipped_windows_per_row(line) * kernels.CLIPPED_DENSE_DIVISOR > line.shape[1]
     # (the top and bottom rows' windows all meet the image edge: dense on any scene)
     assert dense.all() if hole_fraction > 0.1 else not dense[5:-5].any()
-    got_line, got_depth, _, _, _ = fused.refine_finish(line, 1)
+    got_line, got_depth, _, _, _, _ = fused.refine_finish(line, 1)
     fit = ln.refine_lines(line, 5, 3, 0.75, 'numba')
     old_line, old_depth, _ = fused.finalize(line, fit, 1)
     np.testing.assert_array_equal(got_line, old_line)
     np.testing.assert_array_equal(got_depth, old_depth)
+
+
+@pytest.mark.parametrize('refine, min_support', [(True, 1), (True, 0), (False, 1)])
+def test_the_fused_finish_resumed_between_row_steps_equals_one_whole_run(calib, refine,
+                                                                         min_support):
+    """``refine_finish_rows`` over consecutive step ranges: one whole run, bit for bit."""
+    from evspec_depth.core.backend import numba_kernels
+    kernels = numba_kernels()
+    if kernels is None:
+        pytest.skip('numba not importable')
+    fused = DepthEstimator(calib, DepthConfig(backend='numba', refine=refine))
+    b = fused._buffers()
+    rng = np.random.default_rng(7)
+    lag = fused.config.refine_half_window if refine else 0
+    for seed in range(3):
+        line = _noisy_ramp_lines(seed)
+        line[rng.random(line.shape) < 0.05] = -1
+        whole = fused.refine_finish(line, min_support)
+        height = line.shape[0]
+        for _ in range(4):
+            cuts = sorted(int(c) for c in rng.integers(1, height + lag, rng.integers(1, 6)))
+            out_line = np.empty(line.shape, np.float32)
+            out_depth = np.empty(line.shape, np.float32)
+            for start, stop in zip([0] + cuts, cuts + [height + lag]):
+                counts = fused._refine_rows(line, min_support, out_line, out_depth, start,
+                                            stop)
+            assert tuple(int(c) for c in counts) == (whole[2], whole[3], counts[2],
+                                                     whole[4])
+            np.testing.assert_array_equal(out_line, whole[0])
+            np.testing.assert_array_equal(out_depth, whole[1])
+            assert not b['off_mask'].any() and fused._open_off_pixels == 0
+    assert kernels.REFINE_STATE_SIZE == b['refine_state'].size
 
 
 def test_fused_support_filter_equals_the_staged_kernels_at_every_threshold(calib):

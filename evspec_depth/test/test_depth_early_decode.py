@@ -54,7 +54,13 @@ def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_sc
     result = est.depth_from_partial(partial)
     _assert_same(result, reference)
     assert result.early_rows == early.rows       # nothing changed since: all kept
+    # the finish ran over them too (all but the last refine_half_window rows it read)
+    assert result.early_refined_rows == early.rows - est.config.refine_half_window
     assert result.ms['decode_early'] > 0
+    monkeypatch.setattr(DepthEstimator, 'refine_while_arriving', False)
+    unrefined = est.depth_from_partial(_partial(est, events, origin))
+    _assert_same(unrefined, reference)
+    assert unrefined.early_refined_rows == 0 and unrefined.early_rows == early.rows
     monkeypatch.setattr(DepthEstimator, 'decode_while_arriving', False)
     off = _partial(est, events, origin)
     assert off.early is None
@@ -83,6 +89,8 @@ def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
     reference = est.depth_from_events(np.concatenate([events, late]), origin)
     _assert_same(result, reference)
     assert 0 < result.early_rows <= early.rows - 2
+    # the finish had read the changed rows: it runs whole at the close
+    assert early.refine_read > v0 and result.early_refined_rows == 0
 
 
 def test_a_band_decoded_with_a_field_the_close_does_not_find_is_decoded_again(
@@ -171,3 +179,48 @@ def test_the_band_policy_leaves_rows_without_settled_taps_to_the_close(plane_sca
             settled = partial.voted_rows // block - est.EARLY_MARGIN_BLOCK_ROWS
             assert hi[decoded].max() < settled
     assert isinstance(partial.early, pipeline.EarlyDecode)
+
+
+def _kernel_scratch_clean(est):
+    return not est._buffers()['off_mask'].any() and est._open_off_pixels == 0
+
+
+def test_an_early_finish_left_open_does_not_leak_into_the_next_scans(plane_scan, calib,
+                                                                     plane_frames):
+    """An unclosed scan's finish flags in the scratch: the next whole finish clears them.
+
+    (A scan whose close never comes: a reset, a dropped scan.)
+    """
+    est, events, origin = plane_scan
+    partial = _partial(est, events, origin)
+    assert partial.early.refine_read > 0 and est._open_off_pixels > 0
+    assert est._buffers()['off_mask'].any()
+    frames, _ = plane_frames
+    other = frames[0].events, int(frames[0].triggers['t'][0])
+    _assert_same(est.depth_from_events(*other), DepthEstimator(calib).depth_from_events(*other))
+    assert _kernel_scratch_clean(est)
+    result = est.depth_from_partial(partial)     # its scratch was taken: the whole finish
+    _assert_same(result, est.depth_from_events(events, origin))
+    assert result.early_refined_rows == 0 and _kernel_scratch_clean(est)
+    resumed = est.depth_from_partial(_partial(est, events, origin))
+    assert resumed.early_refined_rows > 0 and _kernel_scratch_clean(est)
+
+
+def test_scans_wait_with_the_finish_after_one_the_close_could_not_resume(plane_scan):
+    est, events, origin = plane_scan
+    retry = est.REFINE_EARLY_RETRY_SCANS
+    partial = _partial(est, events, origin)
+    lit = np.argwhere(np.isfinite(partial.time_us)
+                      & (np.arange(partial.time_us.shape[0]) < partial.early.refine_read)[:, None])
+    v, u = (int(i) for i in lit[len(lit) // 2])
+    late = events[:1].copy()
+    late['x'], late['y'], late['p'] = u, v, 1
+    late['t'] = origin + int(partial.time_us[v, u]) - 5
+    partial.add(late)               # a row the finish had read changes
+    assert est.depth_from_partial(partial).early_refined_rows == 0
+    for _ in range(retry):
+        partial = _partial(est, events, origin)
+        assert partial.early.refine_read == 0 and partial.early.rows > 0
+        result = est.depth_from_partial(partial)
+        assert result.early_refined_rows == 0 and result.early_rows > 0
+    assert est.depth_from_partial(_partial(est, events, origin)).early_refined_rows > 0

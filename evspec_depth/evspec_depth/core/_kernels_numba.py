@@ -1299,6 +1299,41 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     float32, NaN = none. Returns ``(rejected by support, valid pixels, off pixels,
     decoded pixels)`` (decoded: ``line ≥ 0``, counted in the last loop over each row).
     """
+    width = line.shape[1]
+    lag = half if refine else 0
+    return refine_finish_rows(
+        line, refine, half, jump, reject, min_support, analytic, line_centre, line_focal,
+        alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
+        min_depth, max_depth, run_start, window_sum, off_mask, flagged, fit_row,
+        support_row, out_line, out_depth, support, 0, line.shape[0] + lag,
+        np.zeros(REFINE_STATE_SIZE, np.int64), np.zeros((3, 2, width + 2), np.int32),
+        np.empty(width, np.int32))
+
+
+REFINE_STATE_SIZE = 4
+""":func:`refine_finish_rows`'s counters carried between calls: rejected, valid, decoded
+pixels and listed off pixels so far."""
+
+
+@_jit
+def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
+                       line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y,
+                       plane_normal, plane_offset, steps, min_depth, max_depth, run_start,
+                       window_sum, off_mask, flagged, fit_row, support_row, out_line,
+                       out_depth, support, row_from, row_to, state, pairs, run_row):
+    """:func:`refine_finish`'s row loop from step ``row_from`` to ``row_to``, resumable.
+
+    The loop's steps ``r`` run over ``[0, H + lag)`` (``lag = half`` with ``refine``,
+    else 0); step ``r`` reads the lines of rows ``≤ r`` (``≤ r + 1`` when ``lag`` is 0) and
+    finishes row ``r − lag``. Calls over consecutive step ranges give exactly one whole
+    call's results, provided the rows read do not change in between: everything the loop
+    carries from step to step is in the scratch (``window_sum``, ``run_start``,
+    ``off_mask`` / ``flagged``, ``support``), in ``state`` (``REFINE_STATE_SIZE`` int64:
+    the counters) and in ``pairs`` (3, 2, W + 2) int32 / ``run_row`` (W,) int32. The
+    first call (``row_from`` 0) resets them; the call that reaches ``H + lag`` refits
+    around the off pixels and clears ``off_mask``. Returns the counters so far, as
+    :func:`refine_finish`.
+    """
     height, width = line.shape
     full = 2 * half + 1
     inv_full = 1.0 / full
@@ -1306,14 +1341,17 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     lines_max = plane_offset.size - 1
     use_support = min_support > 0
     pair_right = np.zeros(width + 2, np.int32)
-    pair_down = np.zeros((2, width + 2), np.int32)
-    pair_down_right = np.zeros((2, width + 2), np.int32)
-    pair_down_left = np.zeros((2, width + 2), np.int32)
-    window_sum[:] = 0
-    nflag = 0
-    rejected = 0
-    valid = 0
-    decoded = 0
+    pair_down = pairs[0]
+    pair_down_right = pairs[1]
+    pair_down_left = pairs[2]
+    if row_from == 0:
+        pairs[:] = 0
+        window_sum[:] = 0
+        state[:] = 0
+    rejected = state[0]
+    valid = state[1]
+    decoded = state[2]
+    nflag = state[3]
     lag = half if refine else 0
     # a dense row's clipped windows, all at once: Σ k, Σ j·k over the window's rows, the
     # rows below / above the pixel in it, and whether the run still goes on downwards
@@ -1324,14 +1362,13 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     rows_up = np.empty(span)
     alive = np.empty(span)
     line_row = np.empty(width, np.float32)
-    run_row = np.empty(width, np.int32)
     centre32 = np.float32(line_centre)
     inv_focal32 = np.float32(inv_focal)
     alpha32 = np.float32(alpha)
     beta32 = np.float32(beta)
     min_d32 = _float32_at_least(min_depth)     # z32 >= min_d32 ⇔ z32 >= min_depth
     max_d32 = _float32_at_most(max_depth)
-    for r in range(height + lag):
+    for r in range(row_from, min(row_to, height + lag)):
         if r < height:
             # the runs' starts in a local row, then stored: read and written in one (H, W)
             # array, LLVM cannot rule out the rows overlapping and keeps the loop scalar
@@ -1496,6 +1533,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         rejected += row_rejected
         valid += row_valid
         decoded += row_decoded
+    state[0] = rejected
+    state[1] = valid
+    state[2] = decoded
+    state[3] = nflag
+    if row_to < height + lag:
+        return rejected, valid, nflag, decoded
     # refit, without the off pixels, every pixel whose window holds one (the column
     # code's second fit; windows without an off pixel keep their first fit): per off
     # pixel the rows of its column whose window reaches it, with the window's integer
@@ -1558,6 +1601,7 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         resume[u, 3], resume[u, 4], resume[u, 5] = mk, mjk, hi
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
+    state[1] = valid
     return rejected, valid, nflag, decoded
 
 

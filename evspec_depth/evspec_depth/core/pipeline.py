@@ -148,7 +148,9 @@ class DepthResult:
     ``rejected_surface``,
     ``valid``) and ``ms``: per-stage timings [ms] (``decode_early``: the time the rows
     decoded while the scan arrived took then, not part of ``depth``); ``early_rows``: how
-    many of those rows the close kept.
+    many of those rows the close kept; ``early_refined_rows``: how many rows the sub-line
+    fit, support filter and triangulation had finished while the scan arrived, which the
+    close kept (its loop resumed after them).
     """
 
     depth: np.ndarray
@@ -159,6 +161,7 @@ class DepthResult:
     stats: dict = field(default_factory=dict)
     ms: dict = field(default_factory=dict)
     early_rows: int = 0
+    early_refined_rows: int = 0
 
     @property
     def latency_us(self):
@@ -276,6 +279,16 @@ class EarlyDecode:
     :meth:`DepthEstimator._rows_to_redo`); ``config`` / ``prior``: what it was decoded
     with; ``changed_rows``: the partial map's; ``frontier``: the next row to decode;
     ``ms``: time spent.
+
+    The per-pixel latency floor is applied to each band right after its decode (it reads
+    and moves single pixels only; ``floor_moved`` (H,) int32 counts its moves per row, the
+    close adds those of the rows it keeps). The fused sub-line fit + support filter +
+    triangulation (``refine_finish_rows``) also
+    runs over the rows decoded so far: ``refine_step`` is the next step of its row loop,
+    ``refine_read`` how many rows of ``line_int`` it has read (their lines as read are in
+    ``refine_lines``), ``out_line`` / ``out_depth`` its outputs. The close resumes the
+    loop there when those rows of its final lines (after the floor, the layer split and
+    the envelope) equal what was read, bit for bit, and runs it whole otherwise.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
@@ -287,6 +300,13 @@ class EarlyDecode:
         self.changed_rows = changed_rows
         self.frontier = 0
         self.ms = 0.0
+        self.floor_moved = np.zeros(shape[0], np.int32)
+        self.refine_blocked = False
+        self.refine_step = 0
+        self.refine_read = 0
+        self.refine_lines = None
+        self.out_line = None
+        self.out_depth = None
 
     @property
     def rows(self):
@@ -330,6 +350,8 @@ class DepthEstimator:
                                  self.block_model.shape[1])
         self._column_taps = (taps[0], taps[1])
         self._scratch_owner = None      # the EarlyDecode whose rows the scratch holds
+        self._open_off_pixels = 0       # off_mask flags an unfinished refine left set
+        self._refine_early_skips = 0    # scans whose finish waits for the close (retry)
 
     ROW_LATENCY_MARGIN_US = 1000.0
     """Latency allowed after a row's last possible line before its votes are counted [µs]
@@ -375,6 +397,10 @@ class DepthEstimator:
                 'fit_row': np.empty(width, np.float64),
                 'support_row': np.empty(width, np.int32),
                 'support': np.empty((height, width), np.uint8),
+                # refine_finish_rows's loop state between calls (an early finish)
+                'refine_state': np.zeros(numba_kernels().REFINE_STATE_SIZE, np.int64),
+                'refine_pairs': np.zeros((3, 2, width + 2), np.int32),
+                'run_row': np.empty(width, np.int32),
                 'gate': np.empty((height, width), np.uint8),
                 'floor_flags': np.empty((height, width), np.uint8),
                 'floor_rows': np.empty(height, np.int32),
@@ -573,6 +599,8 @@ class DepthEstimator:
                                                       field_.inverse_reflectance, prior,
                                                       self.backend)
         floor_moved = self._enforce_floor(tmap, line_int, resid, depth0, prior)
+        if early is not None:
+            floor_moved += int(early.floor_moved[redo == 0].sum())
         ms['decode'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         layer_blocks = relabelled = 0
@@ -602,9 +630,11 @@ class DepthEstimator:
         t = time.perf_counter()
         if fast:
             # refine + support filter + triangulation fused in one row-major kernel
-            line, depth, rejected, valid, decoded = self.refine_finish(line_int, support)
+            line, depth, rejected, valid, decoded, refined_early = self.refine_finish(
+                line_int, support, early)
             ms['refine'] = 0.0
         else:
+            refined_early = 0
             fit = None
             if c.refine:
                 fit = ln.refine_lines(line_int, c.refine_half_window, c.refine_jump_lines,
@@ -637,7 +667,8 @@ class DepthEstimator:
         return DepthResult(depth=depth, line=line, line_integer=line_int, time_us=tmap,
                            latency_field=field_, stats=stats, ms=ms,
                            early_rows=0 if early is None else
-                           int(np.count_nonzero(redo == 0)))
+                           int(np.count_nonzero(redo == 0)),
+                           early_refined_rows=refined_early)
 
     def _decode_in_kernel(self, field_, prior):
         """Tell whether :meth:`_decode` runs the numba kernel (else the numpy path)."""
@@ -705,6 +736,16 @@ class DepthEstimator:
     close; the same result, tests compare both). Read at every packet: depth_node turns it
     off while packets queue (``EARLY_BACKLOG_PACKETS``)."""
 
+    refine_while_arriving = True
+    """With :attr:`decode_while_arriving`: also run the fused sub-line fit + support filter
+    + triangulation over the rows decoded early (the close resumes its row loop after them
+    where they are unchanged; the same result, tests compare both)."""
+
+    REFINE_EARLY_RETRY_SCANS = 8
+    """Scans that leave the finish to the close after one whose early finish the close
+    could not resume (a scene whose envelope or layer split moves lines in the early rows:
+    the branch, the canopy), before it is tried again."""
+
     EARLY_BAND_ROWS = 128
     """Rows an early decode waits for before it runs: each run resolves the block rows
     around its band again (plane, one process: 64 rows took 0.64 ms off the close for
@@ -757,16 +798,45 @@ class DepthEstimator:
         if early is None:
             early = partial.early = EarlyDecode(self.geometry.shape, c, prior,
                                                 partial.changed_rows)
+            if self._refine_early_skips:
+                early.refine_blocked = True         # the finish did not resume lately
+                self._refine_early_skips -= 1
         mask = np.zeros(self.geometry.height, np.uint8)
         mask[start:limit] = 1
         self._decode(partial.time_us, field_, prior, early, mask, window[0])
+        self._floor_early(partial.time_us, early, prior, start, limit)
         inverse = field_.filled_inverse if field_.corrects_distance else None
         early.bands.append((window[0], field_.filled_us.copy(),
                             None if inverse is None else inverse.copy()))
         early.band_of_row[start:limit] = len(early.bands) - 1
         early.frontier = limit
         self._scratch_owner = early
+        if self.refine_while_arriving and not early.refine_blocked:
+            self._refine_early(early, limit)
         early.ms += 1e3 * (time.perf_counter() - t0)
+
+    def _floor_early(self, tmap, early, prior, start, stop):
+        """Apply the latency floor to the early rows ``[start, stop)`` just decoded.
+
+        With the decode's own screen of those rows only (the close screens again; a pixel
+        the floor moved stays: its new line passes the floor). Without that screen the
+        floor waits for the close, and the finish cannot start early on these rows.
+        """
+        if not (self._floor_on(prior) and self._floor_screened):
+            early.refine_blocked = True
+            return
+        b = self._buffers()
+        counts = np.zeros_like(b['floor_rows'])
+        counts[start:stop] = b['floor_rows'][start:stop]
+        if not counts.any():
+            return
+        before = early.line_int[start:stop].copy()
+        ln.enforce_latency_floor(tmap, early.line_int, b['resid'], b['depth0'],
+                                 self.geometry, prior, self.config.pixel_floor_tolerance_us,
+                                 b['gate'] if self._gate_valid else None, self.backend,
+                                 (b['floor_flags'], counts))
+        early.floor_moved[start:stop] = np.count_nonzero(
+            early.line_int[start:stop] != before, axis=1)
 
     def _rows_to_redo(self, early, field_, tmap):
         """(H,) uint8: 1 for the rows the close decodes, 0 for the early rows it keeps.
@@ -848,28 +918,82 @@ class DepthEstimator:
         gate = self._buffers()['gate']
         gate[mask[:g.height, :g.width]] = 1
 
-    def refine_finish(self, line_int, min_support):
+    def refine_finish(self, line_int, min_support, early=None):
         """Sub-line fit (when ``refine``), support filter and triangulation in one kernel.
 
         The numba counterpart of :func:`.lines.refine_lines` + :meth:`finalize` (the same
         results). Returns ``(line float32 (H, W), depth float32 (H, W) [m], rejected
-        pixels, valid pixels, decoded pixels)`` (decoded: ``line_int ≥ 0``, counted in the
-        kernel's last pass over each row rather than in a full-image numpy pass).
+        pixels, valid pixels, decoded pixels, rows finished early)`` (decoded: ``line_int
+        ≥ 0``, counted in the kernel's last pass over each row rather than in a
+        full-image numpy pass). ``early``: an :class:`EarlyDecode` whose rows the loop
+        already ran over while the scan arrived (:meth:`_refine_early`); it resumes after
+        them when their lines in ``line_int`` are still bit for bit what it read.
+        """
+        line_int = np.ascontiguousarray(line_int, np.int32)
+        resume = early is not None and early.refine_read > 0 and np.array_equal(
+            line_int[:early.refine_read], early.refine_lines[:early.refine_read])
+        if resume:
+            out_line, out_depth, start = early.out_line, early.out_depth, early.refine_step
+        else:
+            if early is not None and early.refine_read > 0:
+                # the close changed rows the finish had read (envelope moves, layer
+                # re-decodes, late events): wasted work, so the next scans wait
+                self._refine_early_skips = self.REFINE_EARLY_RETRY_SCANS
+            out_line = np.empty(line_int.shape, np.float32)
+            out_depth = np.empty(line_int.shape, np.float32)
+            start = 0
+        lag = self.config.refine_half_window if self.config.refine else 0
+        rejected, valid, _, decoded = self._refine_rows(
+            line_int, min_support, out_line, out_depth, start, line_int.shape[0] + lag)
+        return (out_line, out_depth, int(rejected), int(valid), int(decoded),
+                max(start - lag, 0))
+
+    def _refine_rows(self, line_int, min_support, out_line, out_depth, step_from, step_to):
+        """Run ``refine_finish_rows`` over loop steps ``[step_from, step_to)`` (scratch).
+
+        A run from step 0 first clears the off-pixel flags an unfinished run left in the
+        scratch (an early finish the close did not resume: the kernel wants them zero).
         """
         c = self.config
         g = self.geometry
         b = self._buffers()
-        out_line = np.empty(line_int.shape, np.float32)
-        out_depth = np.empty(line_int.shape, np.float32)
-        rejected, valid, _, decoded = numba_kernels().refine_finish(
-            np.ascontiguousarray(line_int, np.int32), bool(c.refine),
-            int(c.refine_half_window), int(c.refine_jump_lines),
+        if step_from == 0 and self._open_off_pixels:
+            flags = b['off_pixels'][:self._open_off_pixels]
+            b['off_mask'][flags[:, 0], flags[:, 1]] = 0
+        counts = numba_kernels().refine_finish_rows(
+            line_int, bool(c.refine), int(c.refine_half_window), int(c.refine_jump_lines),
             float(c.refine_reject_lines), int(min_support), bool(g.analytic), g.line_centre,
             g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a, g.ray_b, g.ray_x, g.ray_y,
             g.plane_normal, g.plane_offset, g.plane_table_steps, c.min_depth_m,
             c.max_depth_m, b['run_start'], b['window_sum'], b['off_mask'], b['off_pixels'],
-            b['fit_row'], b['support_row'], out_line, out_depth, b['support'])
-        return out_line, out_depth, int(rejected), int(valid), int(decoded)
+            b['fit_row'], b['support_row'], out_line, out_depth, b['support'],
+            int(step_from), int(step_to), b['refine_state'], b['refine_pairs'], b['run_row'])
+        lag = c.refine_half_window if c.refine else 0
+        self._open_off_pixels = 0 if step_to >= line_int.shape[0] + lag else int(counts[2])
+        return counts
+
+    def _refine_early(self, early, rows):
+        """Run the finish's row loop over the first ``rows`` rows of ``early.line_int``.
+
+        Steps that read only those rows (``< rows − 1`` without the sub-line fit, whose
+        support pairs read one row further) are run; the rows read are copied for the
+        close's check.
+        """
+        c = self.config
+        lag = c.refine_half_window if c.refine else 0
+        step_to = rows if lag else rows - 1
+        if step_to <= early.refine_step:
+            return
+        if early.out_line is None:
+            early.out_line = np.empty(early.line_int.shape, np.float32)
+            early.out_depth = np.empty(early.line_int.shape, np.float32)
+            early.refine_lines = np.empty(early.line_int.shape, np.int32)
+        support = c.min_support if c.outlier_filter else 0
+        self._refine_rows(early.line_int, support, early.out_line, early.out_depth,
+                          early.refine_step, step_to)
+        early.refine_lines[early.refine_read:rows] = early.line_int[early.refine_read:rows]
+        early.refine_step = step_to
+        early.refine_read = rows
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.

@@ -14,8 +14,10 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   time map and the latency votes are built per 1 ms packet while it arrives (as
   ``DepthStream`` / depth_node do) and the rows whose latency field is settled are
   decoded in bands as they complete (``decode_while_arriving``; off with
-  ``--no-decode-while-arriving``); ``per_packet_ms_per_scan``: that work, summed over
-  the scan's packets;
+  ``--no-decode-while-arriving``), the sub-line fit, support filter and triangulation
+  running over those rows too (``refine_while_arriving``, the close resumes after them;
+  off with ``--no-refine-while-arriving``, here and in the live node);
+  ``per_packet_ms_per_scan``: that work, summed over the scan's packets;
 - ``stages_median_ms``: the pipeline's stages;
 - ``latency_ms`` / ``latency_p95_ms`` (unless ``--no-latency``): driver_node (virtual rig,
   real time) in its own process (``--one-process``: in this one) and depth_node + the
@@ -84,6 +86,10 @@ def build_parser():
                         help='decode every row at the scan close, offline and in the live '
                              'node (the default decodes settled rows while a per-packet '
                              'scan arrives: the same depth, less work at the close)')
+    parser.add_argument('--no-refine-while-arriving', action='store_true',
+                        help='leave the sub-line fit, support filter and triangulation of '
+                             'the early rows to the scan close (the default runs them as '
+                             'the rows are decoded and resumes after them at the close)')
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
     parser.add_argument('--default-malloc', action='store_true',
                         help="keep glibc's mmap / trim thresholds (freed megabyte buffers go "
@@ -367,6 +373,9 @@ def main(argv=None):
         from evspec_depth.core.pipeline import DepthEstimator
         estimator = DepthEstimator(args.calib, depth_config(args))
         estimator.decode_while_arriving = not args.no_decode_while_arriving
+        if args.no_refine_while_arriving:
+            # (the class attribute: the live part's depth_node runs in this process)
+            DepthEstimator.refine_while_arriving = False
         estimator.warm_up()     # every kernel loaded, as depth_node does before its first scan
         scans = simulate(args.calib, args.scene, args.distance_m, args.frames + args.warmup,
                          args.seed)
@@ -375,6 +384,7 @@ def main(argv=None):
         payload.update(scene=args.scene, distance_m=args.distance_m,
                        backend=estimator.backend, retained_freed_memory=retained,
                        decode_while_arriving=estimator.decode_while_arriving,
+                       refine_while_arriving=estimator.refine_while_arriving,
                        cpu_count=os.cpu_count(),
                        load_average=list(os.getloadavg()))
         if not args.no_latency:
