@@ -224,3 +224,11 @@ def test_scans_wait_with_the_finish_after_one_the_close_could_not_resume(plane_s
         result = est.depth_from_partial(partial)
         assert result.early_refined_rows == 0 and result.early_rows > 0
     assert est.depth_from_partial(_partial(est, events, origin)).early_refined_rows > 0
+
+
+def test_without_the_latency_floor_the_early_finish_still_resumes(plane_scan, calib):
+    _, events, origin = plane_scan
+    est = DepthEstimator(calib, pipeline.DepthConfig(pixel_floor=False))
+    result = est.depth_from_partial(_partial(est, events, origin))
+    _assert_same(result, est.depth_from_events(events, origin))
+    assert result.early_refined_rows > 0 and result.stats['floor_moved'] == 0

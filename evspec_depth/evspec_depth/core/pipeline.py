@@ -822,7 +822,9 @@ class DepthEstimator:
         the floor moved stays: its new line passes the floor). Without that screen the
         floor waits for the close, and the finish cannot start early on these rows.
         """
-        if not (self._floor_on(prior) and self._floor_screened):
+        if not self._floor_on(prior):
+            return
+        if not self._floor_screened:
             early.refine_blocked = True
             return
         b = self._buffers()
