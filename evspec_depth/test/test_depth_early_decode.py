@@ -54,8 +54,10 @@ def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_sc
     result = est.depth_from_partial(partial)
     _assert_same(result, reference)
     assert result.early_rows == early.rows       # nothing changed since: all kept
-    # the finish ran over them too (all but the last refine_half_window rows it read)
+    # the finish ran over them too (all but the last refine_half_window rows it read),
+    # and the envelope's first pass (all but the last envelope_radius_px)
     assert result.early_refined_rows == early.rows - est.config.refine_half_window
+    assert result.early_envelope_rows == early.rows - est.config.envelope_radius_px
     assert result.ms['decode_early'] > 0
     monkeypatch.setattr(DepthEstimator, 'refine_while_arriving', False)
     unrefined = est.depth_from_partial(_partial(est, events, origin))
@@ -89,8 +91,10 @@ def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
     reference = est.depth_from_events(np.concatenate([events, late]), origin)
     _assert_same(result, reference)
     assert 0 < result.early_rows <= early.rows - 2
-    # the finish had read the changed rows: it runs whole at the close
+    # the finish had read the changed rows: it runs whole at the close, and so does the
+    # envelope's first pass (a row it read was decoded again)
     assert early.refine_read > v0 and result.early_refined_rows == 0
+    assert result.early_envelope_rows == 0
 
 
 def test_a_band_decoded_with_a_field_the_close_does_not_find_is_decoded_again(
@@ -165,6 +169,9 @@ def test_a_layered_scene_decodes_early_as_it_would_at_the_close(calib):
     result = est.depth_from_partial(_partial(est, frame.events, origin))
     _assert_same(result, reference)
     assert result.early_rows > 0
+    # the layer split re-decoded pixels: the envelope and the finish run whole
+    assert reference.stats['layer_relabelled'] > 0
+    assert result.early_envelope_rows == 0 and result.early_refined_rows == 0
 
 
 def test_the_band_policy_leaves_rows_without_settled_taps_to_the_close(plane_scan):
@@ -232,3 +239,33 @@ def test_without_the_latency_floor_the_early_finish_still_resumes(plane_scan, ca
     result = est.depth_from_partial(_partial(est, events, origin))
     _assert_same(result, est.depth_from_events(events, origin))
     assert result.early_refined_rows > 0 and result.stats['floor_moved'] == 0
+
+
+def test_the_envelopes_first_pass_goes_on_from_the_early_rows_with_their_moves(calib,
+                                                                               monkeypatch):
+    """Early envelope moves (a dark plane with a step, no second layer) are the close's."""
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable: only the numba path decodes early')
+    from evspec_driver.core.virtual_rig import VirtualRig
+    rig = VirtualRig('wire_globe', calib, seed=0, scene_params={'distance_m': 1.0},
+                     encode=False)
+    rig.frame()
+    frame = rig.frame()
+    origin = int(frame.triggers['t'][0])
+    est = DepthEstimator(calib, pipeline.DepthConfig(layer_split=False))
+    reference = est.depth_from_events(frame.events, origin)
+    counted = {}
+    kernel = numba_kernels().envelope_lines_rows
+
+    def spy(*args):
+        moves = kernel(*args)
+        counted.setdefault(args[-3], moves - args[-1])      # moves of the early rows
+        return moves
+
+    monkeypatch.setattr(numba_kernels(), 'envelope_lines_rows', spy)
+    result = est.depth_from_partial(_partial(est, frame.events, origin))
+    _assert_same(result, reference)
+    assert result.early_envelope_rows > 0 and reference.stats['envelope_moved'] > 0
+    early_moves = sum(n for start, n in counted.items() if start < result.early_envelope_rows)
+    assert early_moves > 0

@@ -1877,11 +1877,31 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     others it visits (not written where skipped: :func:`envelope_region` of the next
     pass reads it). Returns how many pixels moved.
     """
+    return envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
+                               min_count, lines, ray_a, ray_b, line_centre, line_focal,
+                               alpha, beta, phase_even, phase_odd, line_start, law_offset,
+                               cos_min, monotone, gate, moves, suspects, clear_suspects, 0,
+                               line.shape[0], 0)
+
+
+@_jit
+def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
+                        min_count, lines, ray_a, ray_b, line_centre, line_focal, alpha,
+                        beta, phase_even, phase_odd, line_start, law_offset, cos_min,
+                        monotone, gate, moves, suspects, clear_suspects, row_from, row_to,
+                        first_move):
+    """:func:`envelope_lines` over rows ``[row_from, row_to)``, its moves from ``first_move``.
+
+    A row's tests read only rows within ``radius`` of it (and its own gate and times), so
+    row ranges called in order, each appending to the same ``moves`` (``first_move``: the
+    moves so far) and ``suspects``, give one whole pass's moves and flags as long as the
+    rows they read do not change in between. Returns the moves so far.
+    """
     height, width = line.shape
     size = 2 * radius + 1
     buf = np.empty(size * size)
     buf32 = np.empty(size * size, np.float32)
-    changed = 0
+    changed = first_move
     gated = gate.size > 0
     track = suspects.size > 0
     clear = track and clear_suspects
@@ -1889,7 +1909,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     visit = np.empty(width, np.int64)
     column_extreme = np.empty(width, np.float32)
     rounded_counts = np.zeros(COUNTED_SPAN, np.int32)
-    for v in range(height):
+    for v in range(max(row_from, 0), min(row_to, height)):
         opened = width
         todo = width        # pixels visited: the row, or a dense row's listed candidates
         if gated:

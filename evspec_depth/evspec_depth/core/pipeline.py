@@ -150,7 +150,8 @@ class DepthResult:
     decoded while the scan arrived took then, not part of ``depth``); ``early_rows``: how
     many of those rows the close kept; ``early_refined_rows``: how many rows the sub-line
     fit, support filter and triangulation had finished while the scan arrived, which the
-    close kept (its loop resumed after them).
+    close kept (its loop resumed after them); ``early_envelope_rows``: the same for the
+    envelope's first pass.
     """
 
     depth: np.ndarray
@@ -162,6 +163,7 @@ class DepthResult:
     ms: dict = field(default_factory=dict)
     early_rows: int = 0
     early_refined_rows: int = 0
+    early_envelope_rows: int = 0
 
     @property
     def latency_us(self):
@@ -282,7 +284,12 @@ class EarlyDecode:
 
     The per-pixel latency floor is applied to each band right after its decode (it reads
     and moves single pixels only; ``floor_moved`` (H,) int32 counts its moves per row, the
-    close adds those of the rows it keeps). The fused sub-line fit + support filter +
+    close adds those of the rows it keeps). The envelope's first pass
+    (``envelope_lines_rows``) runs over the rows whose ± ``envelope_radius_px``
+    neighbourhood is decoded (``envelope_rows``; its moves and suspect flags so far in
+    ``envelope_moves`` / ``envelope_count`` / ``envelope_suspects``): the close runs on from
+    there when none of the rows it read was decoded again and the layer split moved
+    nothing. The fused sub-line fit + support filter +
     triangulation (``refine_finish_rows``) also
     runs over the rows decoded so far: ``refine_step`` is the next step of its row loop,
     ``refine_read`` how many rows of ``line_int`` it has read (their lines as read are in
@@ -302,6 +309,10 @@ class EarlyDecode:
         self.ms = 0.0
         self.floor_moved = np.zeros(shape[0], np.int32)
         self.refine_blocked = False
+        self.envelope_rows = 0
+        self.envelope_moves = None
+        self.envelope_count = 0
+        self.envelope_suspects = None
         self.refine_step = 0
         self.refine_read = 0
         self.refine_lines = None
@@ -619,12 +630,15 @@ class DepthEstimator:
                     self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        moved = 0
+        moved = envelope_early = 0
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
+            first = self._early_envelope(early, line_int, redo, relabelled) if fast else None
+            envelope_early = 0 if first is None else first[0]
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
-                                         monotone=self._monotone, gate=gate)
+                                         monotone=self._monotone, gate=gate,
+                                         first_pass=first)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -668,7 +682,8 @@ class DepthEstimator:
                            latency_field=field_, stats=stats, ms=ms,
                            early_rows=0 if early is None else
                            int(np.count_nonzero(redo == 0)),
-                           early_refined_rows=refined_early)
+                           early_refined_rows=refined_early,
+                           early_envelope_rows=envelope_early)
 
     def _decode_in_kernel(self, field_, prior):
         """Tell whether :meth:`_decode` runs the numba kernel (else the numpy path)."""
@@ -812,7 +827,7 @@ class DepthEstimator:
         early.frontier = limit
         self._scratch_owner = early
         if self.refine_while_arriving and not early.refine_blocked:
-            self._refine_early(early, limit)
+            self._finish_early(partial.time_us, early, limit)
         early.ms += 1e3 * (time.perf_counter() - t0)
 
     def _floor_early(self, tmap, early, prior, start, stop):
@@ -928,7 +943,7 @@ class DepthEstimator:
         pixels, valid pixels, decoded pixels, rows finished early)`` (decoded: ``line_int
         ≥ 0``, counted in the kernel's last pass over each row rather than in a
         full-image numpy pass). ``early``: an :class:`EarlyDecode` whose rows the loop
-        already ran over while the scan arrived (:meth:`_refine_early`); it resumes after
+        already ran over while the scan arrived (:meth:`_finish_early`); it resumes after
         them when their lines in ``line_int`` are still bit for bit what it read.
         """
         line_int = np.ascontiguousarray(line_int, np.int32)
@@ -974,28 +989,60 @@ class DepthEstimator:
         self._open_off_pixels = 0 if step_to >= line_int.shape[0] + lag else int(counts[2])
         return counts
 
-    def _refine_early(self, early, rows):
-        """Run the finish's row loop over the first ``rows`` rows of ``early.line_int``.
+    def _finish_early(self, tmap, early, rows):
+        """Run the envelope's first pass and the finish over the first ``rows`` early rows.
 
-        Steps that read only those rows (``< rows − 1`` without the sub-line fit, whose
-        support pairs read one row further) are run; the rows read are copied for the
-        close's check.
+        The envelope's rows whose ± radius lie inside them, the finish's steps that read
+        only them (``< rows − 1`` without the sub-line fit, whose support pairs read one
+        row further); the rows read are copied for the close's check.
         """
         c = self.config
+        if early.refine_lines is None:
+            shape = early.line_int.shape
+            early.refine_lines = np.empty(shape, np.int32)
+            early.out_line = np.empty(shape, np.float32)
+            early.out_depth = np.empty(shape, np.float32)
+        early.refine_lines[early.refine_read:rows] = early.line_int[early.refine_read:rows]
+        early.refine_read = max(early.refine_read, rows)
+        envelope_to = rows - c.envelope_radius_px
+        if c.envelope and self._gate_valid and envelope_to > early.envelope_rows:
+            if early.envelope_moves is None:
+                early.envelope_moves = np.empty((early.line_int.size, 3), np.int32)
+                early.envelope_suspects = np.zeros(early.line_int.shape, np.uint8)
+            g = self.geometry
+            early.envelope_count = int(numba_kernels().envelope_lines_rows(
+                early.line_int, self._buffers()['depth0'], tmap, int(c.envelope_radius_px),
+                float(se.QUANTILE), float(se.THRESHOLD_LINES), float(se.REL_TOL),
+                int(se.MIN_COUNT), int(g.lines), g.ray_a, g.ray_b, g.line_centre,
+                g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us,
+                g.line_start_us, float(early.prior.offset_us), float(se.COS_MIN),
+                int(self._monotone), self._buffers()['gate'], early.envelope_moves,
+                early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE, False,
+                early.envelope_rows, envelope_to, early.envelope_count))
+            early.envelope_rows = envelope_to
         lag = c.refine_half_window if c.refine else 0
         step_to = rows if lag else rows - 1
         if step_to <= early.refine_step:
             return
-        if early.out_line is None:
-            early.out_line = np.empty(early.line_int.shape, np.float32)
-            early.out_depth = np.empty(early.line_int.shape, np.float32)
-            early.refine_lines = np.empty(early.line_int.shape, np.int32)
         support = c.min_support if c.outlier_filter else 0
         self._refine_rows(early.line_int, support, early.out_line, early.out_depth,
                           early.refine_step, step_to)
-        early.refine_lines[early.refine_read:rows] = early.line_int[early.refine_read:rows]
         early.refine_step = step_to
-        early.refine_read = rows
+
+    def _early_envelope(self, early, line_int, redo, relabelled):
+        """Return the early envelope pass (``first_pass``) when the close can go on from it.
+
+        None unless no row it read (within the rows the early finish copied) was decoded
+        again, the layer split re-decoded nothing and those lines are bit for bit the same.
+        """
+        if early is None or early.envelope_rows <= 0 or relabelled or not self._gate_valid:
+            return None
+        read = early.refine_read
+        if redo[:read].any() or not np.array_equal(line_int[:read],
+                                                   early.refine_lines[:read]):
+            return None
+        return (early.envelope_rows, early.envelope_moves, early.envelope_count,
+                early.envelope_suspects)
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.

@@ -166,7 +166,7 @@ def warm_up_kernels(geometry):
 def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
                       quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
-                      backend=None, monotone=None, gate=None):
+                      backend=None, monotone=None, gate=None, first_pass=None):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
@@ -176,7 +176,9 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     ``monotone`` (numba path): the :func:`line_depth_monotonicity` shortcut (None = from
     the geometry, 0 = always the exact test); ``gate`` (numba path, (H, W) uint8 or
     None): the decode's latency-law gate flags (0 = cannot move; moved pixels are set to
-    1 here for the next pass).
+    1 here for the next pass). ``first_pass`` (numba path): ``(rows, moves, count,
+    suspects)`` of a first pass already run over rows ``< rows`` on these very inputs
+    (an early decode's, while the scan arrived): the first pass runs on from there.
     """
     from .lines import _line_depth_numpy
     g = geometry
@@ -186,22 +188,28 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         monotone = line_depth_monotonicity(g)
     if use_numba and depth.dtype != np.float32:
         monotone = 0    # the shortcut's same-surface bounds are exact for float32 depths
-    moves = np.empty((line.size, 3), np.int32) if use_numba else None   # pages on demand
     decode_gate = gate if gate is not None else _NO_GATE
     pass_gate = decode_gate
-    # numba: each pass's suspect flags, so that the next visits only what can change
-    suspects = np.zeros(line.shape, np.uint8) if use_numba and int(iterations) > 1 \
-        else _NO_GATE
     last = int(iterations) - 1
+    first_rows = 0
+    if use_numba and first_pass is not None:
+        first_rows, moves, first_moves, suspects = first_pass
+    elif use_numba:
+        moves = np.empty((line.size, 3), np.int32)      # pages on demand
+        first_moves = 0
+        # each pass's suspect flags, so that the next visits only what can change
+        suspects = np.zeros(line.shape, np.uint8) if int(iterations) > 1 else _NO_GATE
     for iteration in range(int(iterations)):
         if use_numba:
-            changed = int(numba_kernels().envelope_lines(
+            changed = int(numba_kernels().envelope_lines_rows(
                 line, depth, tmap, int(radius), float(quantile), float(threshold),
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
                 int(monotone), pass_gate, moves,
-                suspects if iteration < last else _NO_GATE, iteration > 0))
+                suspects if iteration < last else _NO_GATE, iteration > 0,
+                first_rows if iteration == 0 else 0, line.shape[0],
+                first_moves if iteration == 0 else 0))
             if not changed:
                 break
             numba_kernels().envelope_apply(moves, changed, line, depth, decode_gate,
