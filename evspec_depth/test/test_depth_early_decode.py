@@ -152,21 +152,26 @@ def test_early_rows_are_dropped_when_the_scratch_or_the_prior_changed(plane_scan
     _assert_same(result, est.depth_from_events(events, origin))
 
 
-def test_a_layered_scene_decodes_early_as_it_would_at_the_close(calib):
-    """The branch at 1 m (layers, envelope moves, the floor): the same depth."""
+def _second_frame_at_1m(calib, scene, seed):
+    """Return ``(events, origin_us)`` of a scene's second rendered scan at 1 m."""
     from evspec_depth.core.backend import numba_kernels
     from evspec_driver.core.virtual_rig import VirtualRig
     if numba_kernels() is None:
         pytest.skip('numba not importable: only the numba path decodes early')
-    rig = VirtualRig('branch', calib, seed=3, scene_params={'distance_m': 1.0},
+    rig = VirtualRig(scene, calib, seed=seed, scene_params={'distance_m': 1.0},
                      encode=False)
     rig.frame()
     frame = rig.frame()
+    return frame.events, int(frame.triggers['t'][0])
+
+
+def test_a_layered_scene_decodes_early_as_it_would_at_the_close(calib):
+    """The branch at 1 m (layers, envelope moves, the floor): the same depth."""
+    events, origin = _second_frame_at_1m(calib, 'branch', 3)
     est = DepthEstimator(calib)
-    origin = int(frame.triggers['t'][0])
-    reference = est.depth_from_events(frame.events, origin)
+    reference = est.depth_from_events(events, origin)
     assert reference.stats['layer_blocks'] and reference.stats['envelope_moved']
-    result = est.depth_from_partial(_partial(est, frame.events, origin))
+    result = est.depth_from_partial(_partial(est, events, origin))
     _assert_same(result, reference)
     assert result.early_rows > 0
     # the layer split re-decoded pixels: the envelope and the finish run whole
@@ -243,18 +248,11 @@ def test_without_the_latency_floor_the_early_finish_still_resumes(plane_scan, ca
 
 def test_the_envelopes_first_pass_goes_on_from_the_early_rows_with_their_moves(calib,
                                                                                monkeypatch):
-    """Early envelope moves (a dark plane with a step, no second layer) are the close's."""
+    """Envelope moves found in early rows (the wire globe at 1 m, no layer split) count."""
     from evspec_depth.core.backend import numba_kernels
-    if numba_kernels() is None:
-        pytest.skip('numba not importable: only the numba path decodes early')
-    from evspec_driver.core.virtual_rig import VirtualRig
-    rig = VirtualRig('wire_globe', calib, seed=0, scene_params={'distance_m': 1.0},
-                     encode=False)
-    rig.frame()
-    frame = rig.frame()
-    origin = int(frame.triggers['t'][0])
+    events, origin = _second_frame_at_1m(calib, 'wire_globe', 0)
     est = DepthEstimator(calib, pipeline.DepthConfig(layer_split=False))
-    reference = est.depth_from_events(frame.events, origin)
+    reference = est.depth_from_events(events, origin)
     counted = {}
     kernel = numba_kernels().envelope_lines_rows
 
@@ -264,7 +262,7 @@ def test_the_envelopes_first_pass_goes_on_from_the_early_rows_with_their_moves(c
         return moves
 
     monkeypatch.setattr(numba_kernels(), 'envelope_lines_rows', spy)
-    result = est.depth_from_partial(_partial(est, frame.events, origin))
+    result = est.depth_from_partial(_partial(est, events, origin))
     _assert_same(result, reference)
     assert result.early_envelope_rows > 0 and reference.stats['envelope_moved'] > 0
     early_moves = sum(n for start, n in counted.items() if start < result.early_envelope_rows)
