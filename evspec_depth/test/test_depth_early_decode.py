@@ -93,7 +93,7 @@ def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
     assert 0 < result.early_rows <= early.rows - 2
     # the finish had read the changed rows: it runs whole at the close, and so does the
     # envelope's first pass (a row it read was decoded again)
-    assert early.refine_read > v0 and result.early_refined_rows == 0
+    assert early.rows_read > v0 and result.early_refined_rows == 0
     assert result.early_envelope_rows == 0
 
 
@@ -205,7 +205,7 @@ def test_an_early_finish_left_open_does_not_leak_into_the_next_scans(plane_scan,
     """
     est, events, origin = plane_scan
     partial = _partial(est, events, origin)
-    assert partial.early.refine_read > 0 and est._open_off_pixels > 0
+    assert partial.early.rows_read > 0 and est._open_off_pixels > 0
     assert est._buffers()['off_mask'].any()
     frames, _ = plane_frames
     other = frames[0].events, int(frames[0].triggers['t'][0])
@@ -223,7 +223,7 @@ def test_scans_wait_with_the_finish_after_one_the_close_could_not_resume(plane_s
     retry = est.REFINE_EARLY_RETRY_SCANS
     partial = _partial(est, events, origin)
     lit = np.argwhere(np.isfinite(partial.time_us)
-                      & (np.arange(partial.time_us.shape[0]) < partial.early.refine_read)[:, None])
+                      & (np.arange(partial.time_us.shape[0]) < partial.early.rows_read)[:, None])
     v, u = (int(i) for i in lit[len(lit) // 2])
     late = events[:1].copy()
     late['x'], late['y'], late['p'] = u, v, 1
@@ -232,7 +232,7 @@ def test_scans_wait_with_the_finish_after_one_the_close_could_not_resume(plane_s
     assert est.depth_from_partial(partial).early_refined_rows == 0
     for _ in range(retry):
         partial = _partial(est, events, origin)
-        assert partial.early.refine_read == 0 and partial.early.rows > 0
+        assert partial.early.rows_read == 0 and partial.early.rows > 0
         result = est.depth_from_partial(partial)
         assert result.early_refined_rows == 0 and result.early_rows > 0
     assert est.depth_from_partial(_partial(est, events, origin)).early_refined_rows > 0

@@ -292,8 +292,8 @@ class EarlyDecode:
     nothing. The fused sub-line fit + support filter +
     triangulation (``refine_finish_rows``) also
     runs over the rows decoded so far: ``refine_step`` is the next step of its row loop,
-    ``refine_read`` how many rows of ``line_int`` it has read (their lines as read are in
-    ``refine_lines``), ``out_line`` / ``out_depth`` its outputs. The close resumes the
+    ``rows_read`` how many rows of ``line_int`` it has read (their lines as read are in
+    ``lines_read``), ``out_line`` / ``out_depth`` its outputs. The close resumes the
     loop there when those rows of its final lines (after the floor, the layer split and
     the envelope) equal what was read, bit for bit, and runs it whole otherwise.
     """
@@ -308,14 +308,14 @@ class EarlyDecode:
         self.frontier = 0
         self.ms = 0.0
         self.floor_moved = np.zeros(shape[0], np.int32)
-        self.refine_blocked = False
+        self.finish_blocked = False
         self.envelope_rows = 0
         self.envelope_moves = None
         self.envelope_count = 0
         self.envelope_suspects = None
         self.refine_step = 0
-        self.refine_read = 0
-        self.refine_lines = None
+        self.rows_read = 0
+        self.lines_read = None
         self.out_line = None
         self.out_depth = None
 
@@ -631,9 +631,13 @@ class DepthEstimator:
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         moved = envelope_early = 0
+        # the rows the early envelope pass and finish read: unchanged so far? (compared
+        # once; unless the envelope moves pixels, the finish needs no second look)
+        read_same = fast and early is not None and early.rows_read > 0 and np.array_equal(
+            line_int[:early.rows_read], early.lines_read[:early.rows_read])
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
-            first = self._early_envelope(early, line_int, redo, relabelled) if fast else None
+            first = self._early_envelope(early, redo, relabelled, read_same) if fast else None
             envelope_early = 0 if first is None else first[0]
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
@@ -645,7 +649,7 @@ class DepthEstimator:
         if fast:
             # refine + support filter + triangulation fused in one row-major kernel
             line, depth, rejected, valid, decoded, refined_early = self.refine_finish(
-                line_int, support, early)
+                line_int, support, early, unchanged=read_same and not moved)
             ms['refine'] = 0.0
         else:
             refined_early = 0
@@ -752,9 +756,10 @@ class DepthEstimator:
     off while packets queue (``EARLY_BACKLOG_PACKETS``)."""
 
     refine_while_arriving = True
-    """With :attr:`decode_while_arriving`: also run the fused sub-line fit + support filter
-    + triangulation over the rows decoded early (the close resumes its row loop after them
-    where they are unchanged; the same result, tests compare both)."""
+    """With :attr:`decode_while_arriving`: also run the envelope's first pass and the fused
+    sub-line fit + support filter + triangulation over the rows decoded early (the close
+    goes on after them where their inputs are unchanged; the same result, tests compare
+    both)."""
 
     REFINE_EARLY_RETRY_SCANS = 8
     """Scans that leave the finish to the close after one whose early finish the close
@@ -814,7 +819,7 @@ class DepthEstimator:
             early = partial.early = EarlyDecode(self.geometry.shape, c, prior,
                                                 partial.changed_rows)
             if self._refine_early_skips:
-                early.refine_blocked = True         # the finish did not resume lately
+                early.finish_blocked = True   # no early envelope / finish: none resumed lately
                 self._refine_early_skips -= 1
         mask = np.zeros(self.geometry.height, np.uint8)
         mask[start:limit] = 1
@@ -826,7 +831,7 @@ class DepthEstimator:
         early.band_of_row[start:limit] = len(early.bands) - 1
         early.frontier = limit
         self._scratch_owner = early
-        if self.refine_while_arriving and not early.refine_blocked:
+        if self.refine_while_arriving and not early.finish_blocked:
             self._finish_early(partial.time_us, early, limit)
         early.ms += 1e3 * (time.perf_counter() - t0)
 
@@ -840,7 +845,7 @@ class DepthEstimator:
         if not self._floor_on(prior):
             return
         if not self._floor_screened:
-            early.refine_blocked = True
+            early.finish_blocked = True
             return
         b = self._buffers()
         counts = np.zeros_like(b['floor_rows'])
@@ -935,24 +940,25 @@ class DepthEstimator:
         gate = self._buffers()['gate']
         gate[mask[:g.height, :g.width]] = 1
 
-    def refine_finish(self, line_int, min_support, early=None):
+    def refine_finish(self, line_int, min_support, early=None, unchanged=False):
         """Sub-line fit (when ``refine``), support filter and triangulation in one kernel.
 
-        The numba counterpart of :func:`.lines.refine_lines` + :meth:`finalize` (the same
+        The numba counterpart of :func:`.lines.lines_read` + :meth:`finalize` (the same
         results). Returns ``(line float32 (H, W), depth float32 (H, W) [m], rejected
         pixels, valid pixels, decoded pixels, rows finished early)`` (decoded: ``line_int
         ≥ 0``, counted in the kernel's last pass over each row rather than in a
         full-image numpy pass). ``early``: an :class:`EarlyDecode` whose rows the loop
         already ran over while the scan arrived (:meth:`_finish_early`); it resumes after
-        them when their lines in ``line_int`` are still bit for bit what it read.
+        them when their lines in ``line_int`` are still bit for bit what it read
+        (``unchanged``: the caller knows they are).
         """
         line_int = np.ascontiguousarray(line_int, np.int32)
-        resume = early is not None and early.refine_read > 0 and np.array_equal(
-            line_int[:early.refine_read], early.refine_lines[:early.refine_read])
+        resume = early is not None and early.rows_read > 0 and (unchanged or np.array_equal(
+            line_int[:early.rows_read], early.lines_read[:early.rows_read]))
         if resume:
             out_line, out_depth, start = early.out_line, early.out_depth, early.refine_step
         else:
-            if early is not None and early.refine_read > 0:
+            if early is not None and early.rows_read > 0:
                 # the close changed rows the finish had read (envelope moves, layer
                 # re-decodes, late events): wasted work, so the next scans wait
                 self._refine_early_skips = self.REFINE_EARLY_RETRY_SCANS
@@ -997,13 +1003,13 @@ class DepthEstimator:
         row further); the rows read are copied for the close's check.
         """
         c = self.config
-        if early.refine_lines is None:
+        if early.lines_read is None:
             shape = early.line_int.shape
-            early.refine_lines = np.empty(shape, np.int32)
+            early.lines_read = np.empty(shape, np.int32)
             early.out_line = np.empty(shape, np.float32)
             early.out_depth = np.empty(shape, np.float32)
-        early.refine_lines[early.refine_read:rows] = early.line_int[early.refine_read:rows]
-        early.refine_read = max(early.refine_read, rows)
+        early.lines_read[early.rows_read:rows] = early.line_int[early.rows_read:rows]
+        early.rows_read = max(early.rows_read, rows)
         envelope_to = rows - c.envelope_radius_px
         if c.envelope and self._gate_valid and envelope_to > early.envelope_rows:
             if early.envelope_moves is None:
@@ -1029,17 +1035,16 @@ class DepthEstimator:
                           early.refine_step, step_to)
         early.refine_step = step_to
 
-    def _early_envelope(self, early, line_int, redo, relabelled):
+    def _early_envelope(self, early, redo, relabelled, read_same):
         """Return the early envelope pass (``first_pass``) when the close can go on from it.
 
         None unless no row it read (within the rows the early finish copied) was decoded
-        again, the layer split re-decoded nothing and those lines are bit for bit the same.
+        again, the layer split re-decoded nothing and those lines are bit for bit the same
+        (``read_same``).
         """
-        if early is None or early.envelope_rows <= 0 or relabelled or not self._gate_valid:
+        if not read_same or early.envelope_rows <= 0 or relabelled or not self._gate_valid:
             return None
-        read = early.refine_read
-        if redo[:read].any() or not np.array_equal(line_int[:read],
-                                                   early.refine_lines[:read]):
+        if redo[:early.rows_read].any():
             return None
         return (early.envelope_rows, early.envelope_moves, early.envelope_count,
                 early.envelope_suspects)

@@ -14,8 +14,9 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   time map and the latency votes are built per 1 ms packet while it arrives (as
   ``DepthStream`` / depth_node do) and the rows whose latency field is settled are
   decoded in bands as they complete (``decode_while_arriving``; off with
-  ``--no-decode-while-arriving``), the sub-line fit, support filter and triangulation
-  running over those rows too (``refine_while_arriving``, the close resumes after them;
+  ``--no-decode-while-arriving``), the envelope's first pass and the sub-line fit,
+  support filter and triangulation running over those rows too
+  (``refine_while_arriving``, the close goes on after them;
   off with ``--no-refine-while-arriving``, here and in the live node);
   ``per_packet_ms_per_scan``: that work, summed over the scan's packets;
 - ``stages_median_ms``: the pipeline's stages;
@@ -87,9 +88,10 @@ def build_parser():
                              'node (the default decodes settled rows while a per-packet '
                              'scan arrives: the same depth, less work at the close)')
     parser.add_argument('--no-refine-while-arriving', action='store_true',
-                        help='leave the sub-line fit, support filter and triangulation of '
-                             'the early rows to the scan close (the default runs them as '
-                             'the rows are decoded and resumes after them at the close)')
+                        help="leave the envelope's first pass and the sub-line fit, "
+                             'support filter and triangulation of the early rows to the '
+                             'scan close (the default runs them as the rows are decoded '
+                             'and goes on after them at the close)')
     parser.add_argument('--quick', action='store_true', help='5 scans, no live part')
     parser.add_argument('--default-malloc', action='store_true',
                         help="keep glibc's mmap / trim thresholds (freed megabyte buffers go "
