@@ -62,6 +62,45 @@ def test_bright_surface_cannot_move_three_lines(estimator, backend):
     np.testing.assert_array_equal(line[flank], before[flank])
 
 
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_a_dark_flank_one_line_late_moves_under_the_near_rule_a_bright_one_does_not(
+        estimator, backend):
+    """1.0–1.2 lines over the reference: dark layer pixels move (law at cos 0.3), no other.
+
+    A flank decoded one line late lies 0.5–1.5 lines above its neighbours' lines (theirs
+    and its own rounding), so the far rule alone moves only a part of it. With the patch
+    as the near mask (the layer's pixels) the near rule moves more of a dark flank
+    (30 µs: ≈ 25 µs of excess at the late line passes the near gate), as many as a near
+    gate as loose as the far one would; of a bright flank (9 µs: ≈ 4 µs) none more than
+    the far rule. Without the mask every pixel is tested as by the far rule alone.
+    """
+    g = estimator.geometry
+    for latency_us in (30.0, 9.0):
+        line, depth, tmap, true, flank = _patch(g, 1.0, latency_us, 1,
+                                                flank=slice(310, 330))
+        layer = (true >= 0).astype(np.uint8)
+        out, fixed = {}, {}
+        for rule, kw in (('far only', {'near_threshold': se.THRESHOLD_LINES,
+                                       'near_mask': layer}),
+                         ('no mask', {}),
+                         ('near', {'near_mask': layer}),
+                         ('loose near gate', {'near_mask': layer,
+                                              'near_cos_min': se.COS_MIN})):
+            lc, dc = line.copy(), depth.copy()
+            se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend, **kw)
+            rest = (true >= 0) & ~flank
+            assert np.array_equal(lc[rest], true[rest])         # nothing else moves
+            assert np.all(np.abs(lc[flank] - true[flank]) <= 1)    # none far off
+            out[rule] = lc
+            fixed[rule] = np.count_nonzero(lc[flank] == true[flank])
+        np.testing.assert_array_equal(out['no mask'], out['far only'])
+        if latency_us == 30.0:
+            assert fixed['near'] == fixed['loose near gate'] > 2 * fixed['far only'] > 0
+        else:
+            np.testing.assert_array_equal(out['near'], out['far only'])
+            assert fixed['loose near gate'] > fixed['near']
+
+
 @pytest.mark.parametrize('radius', [3, 5])
 def test_envelope_numpy_and_numba_agree(estimator, radius):
     g = estimator.geometry
@@ -72,17 +111,21 @@ def test_envelope_numpy_and_numba_agree(estimator, radius):
     v, u = np.nonzero(true >= 0)
     depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
     assert se.line_depth_monotonicity(g) != 0         # the portable rig takes the shortcut
-    out = {}
-    for backend, monotone in (('numpy', None), ('numba', None), ('numba_exact', 0)):
-        lc, dc = line.copy(), depth.copy()
-        n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, radius=radius,
-                                 backend=backend[:5], monotone=monotone)
-        out[backend] = (n, lc, dc)
-    for other in ('numba', 'numba_exact'):
-        assert out['numpy'][0] == out[other][0] > 0
-        np.testing.assert_array_equal(out['numpy'][1], out[other][1])
-        np.testing.assert_allclose(out['numpy'][2], out[other][2], rtol=1e-6,
-                                   equal_nan=True)
+    near = np.zeros(true.shape, np.uint8)
+    near[:, 310:] = 1                          # the near rule on part of the patch
+    for mask in (None, near):
+        out = {}
+        for backend, monotone in (('numpy', None), ('numba', None), ('numba_exact', 0)):
+            lc, dc = line.copy(), depth.copy()
+            n = se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, radius=radius,
+                                     backend=backend[:5], monotone=monotone,
+                                     near_mask=mask)
+            out[backend] = (n, lc, dc)
+        for other in ('numba', 'numba_exact'):
+            assert out['numpy'][0] == out[other][0] > 0
+            np.testing.assert_array_equal(out['numpy'][1], out[other][1])
+            np.testing.assert_allclose(out['numpy'][2], out[other][2], rtol=1e-6,
+                                       equal_nan=True)
 
 
 def test_later_envelope_passes_near_moves_only_equal_full_passes(estimator):

@@ -161,3 +161,45 @@ def test_branch_at_1m_is_decoded_on_its_line_with_surface_decisions(calib):
         share[surfaces] = np.mean(res.line_integer[ok] == true_line[ok])
     # measured (seed 0): 0.43 of the branch's pixels on their line without, 0.70 with
     assert share[True] > 0.6 and share[True] > share[False] + 0.2
+
+
+def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_near_rule(
+        calib, monkeypatch):
+    """The branch at 1 m: ``redecode_layer`` marks its pixels (the envelope's near mask).
+
+    Both backends mark the same pixels (their decodes differ in float precision only),
+    and the near rule moves integer lines of marked pixels only: the wall keeps the
+    lines the far rule alone gives it.
+    """
+    _numba_or_skip()
+    from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
+    from evspec_driver.core.virtual_rig import VirtualRig
+    rig = VirtualRig('branch', calib, seed=3, scene_params={'distance_m': 1.0},
+                     encode=False)
+    frame = rig.frame()
+    origin = int(frame.triggers['t'][0])
+    seen = {}
+    redecode = se.envelope_redecode
+
+    def spy(line, *args, near_mask=None, **kwargs):
+        if seen.get('no near'):
+            near_mask = None
+        moved = redecode(line, *args, near_mask=near_mask, **kwargs)
+        seen['mask'] = None if near_mask is None else near_mask.copy()
+        seen['line'] = line.copy()
+        return moved
+
+    monkeypatch.setattr(se, 'envelope_redecode', spy)
+    out = {}
+    for name, backend, near in (('numba', 'numba', True), ('numpy', 'numpy', True),
+                                ('numba far only', 'numba', False)):
+        seen['no near'] = not near
+        DepthEstimator(calib, DepthConfig(backend=backend)).depth_from_events(
+            frame.events, origin)
+        out[name] = (seen['mask'], seen['line'])
+    mask, mask_numpy = out['numba'][0], out['numpy'][0]
+    assert mask is not None and mask.sum() > 500
+    assert np.count_nonzero(mask != mask_numpy) <= 0.005 * mask.sum()
+    changed = out['numba'][1] != out['numba far only'][1]
+    assert changed.any()
+    assert np.all(mask[changed] == 1)

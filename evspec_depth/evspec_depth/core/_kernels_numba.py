@@ -629,14 +629,17 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
                    layer_inverse_q, inv_bin, law_offset, law_coeffs, phase_even, phase_odd,
                    line_start, uniform, scan_start_us, line_period_us, line_centre,
                    line_focal, alpha, beta, ray_a, ray_b, ray_norm2, ray_dot_centre,
-                   centre_norm2, floor, reflectance_max, tolerance_us):
+                   centre_norm2, floor, reflectance_max, tolerance_us, layer_pixels):
     """Decode again, with the layer's latency, the pixels of each block's second layer.
 
     Updates ``line``, ``resid`` and ``depth`` in place; returns how many pixels changed
     line. The layer latency is corrected per pixel for distance like :func:`decode_lines`.
     With ``floor`` each redecoded pixel then takes the latency floor of
     :func:`enforce_latency_floor` (``reflectance_max``, ``tolerance_us``).
+    ``layer_pixels`` (H, W) uint8 (size 0: not kept): set to 1 at every pixel decoded
+    again (the envelope's near rule is for them).
     """
+    mark = layer_pixels.size > 0
     height, width = tmap.shape
     ncoef = law_coeffs.size
     lines = line_start.size
@@ -694,6 +697,8 @@ def redecode_layer(tmap, depth, line, resid, block, nbx, layer_bin, layer_latenc
                 line[v, u] = ki
                 resid[v, u] = r
                 depth[v, u] = zs
+                if mark:
+                    layer_pixels[v, u] = 1
     return changed
 
 
@@ -1856,12 +1861,21 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
 @_jit
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
-                   phase_odd, line_start, law_offset, cos_min, monotone, gate, moves,
-                   suspects, clear_suspects):
+                   phase_odd, line_start, law_offset, cos_min, near_threshold, near_cos_min,
+                   near_mask, monotone, gate, moves, suspects, clear_suspects):
     """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
 
     ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
     row-major order (Jacobi: every test reads the lines before this pass).
+
+    A pixel more than ``threshold`` lines above its reference moves where the latency law
+    allows the new line at ``cos_min``. A pixel of ``near_mask`` (H, W) uint8 (size 0:
+    none; the layer's re-decoded pixels) whose law allows a one-line move at
+    ``near_cos_min`` (larger: a dark pixel) is tested with ``near_threshold`` (smaller)
+    instead, and moves where it is more than that above its reference and the law
+    allows its new line at ``near_cos_min`` — or more than ``threshold`` above it at
+    ``cos_min``. Every other pixel is tested as without the near rule; the dense-row
+    screen tests the smaller threshold where ``near_mask`` is given.
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1880,16 +1894,16 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     return envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                                min_count, lines, ray_a, ray_b, line_centre, line_focal,
                                alpha, beta, phase_even, phase_odd, line_start, law_offset,
-                               cos_min, monotone, gate, moves, suspects, clear_suspects, 0,
-                               line.shape[0], 0)
+                               cos_min, near_threshold, near_cos_min, near_mask, monotone,
+                               gate, moves, suspects, clear_suspects, 0, line.shape[0], 0)
 
 
 @_jit
 def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                         min_count, lines, ray_a, ray_b, line_centre, line_focal, alpha,
                         beta, phase_even, phase_odd, line_start, law_offset, cos_min,
-                        monotone, gate, moves, suspects, clear_suspects, row_from, row_to,
-                        first_move):
+                        near_threshold, near_cos_min, near_mask, monotone, gate, moves,
+                        suspects, clear_suspects, row_from, row_to, first_move):
     """:func:`envelope_lines` over rows ``[row_from, row_to)``, its moves from ``first_move``.
 
     A row's tests read only rows within ``radius`` of it (and its own gate and times), so
@@ -1898,6 +1912,11 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
     rows they read do not change in between. Returns the moves so far.
     """
     height, width = line.shape
+    # the row screen's threshold: the smaller where some pixels may take the near rule;
+    # per pixel the near one only for a near-mask pixel dark enough to move one line
+    far = threshold
+    use_near = near_mask.size > 0 and near_threshold < threshold
+    screen = min(threshold, near_threshold) if use_near else threshold
     size = 2 * radius + 1
     buf = np.empty(size * size)
     buf32 = np.empty(size * size, np.float32)
@@ -1921,7 +1940,7 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
         dense = (monotone != 0 and 0 < v < height - 1
                  and opened * DENSE_ROW_DIVISOR > width)
         if dense:
-            _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centre,
+            _envelope_row_candidates(line, depth, v, screen, ray_a, ray_b, line_centre,
                                      line_focal, alpha, beta, monotone, column_extreme,
                                      candidate)
             if clear:
@@ -1954,9 +1973,13 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             pk = phase_odd[v, u] if k % 2 else phase_even[v, u]
             p1 = phase_even[v, u] if k % 2 else phase_odd[v, u]
             excess_now = t - (line_start[k] + pk) - law_offset
-            if not (excess_now > 0) or \
-                    (t - (line_start[k - 1] + p1) - law_offset) * cos_min > excess_now:
+            excess_down = t - (line_start[k - 1] + p1) - law_offset
+            if not (excess_now > 0) or excess_down * cos_min > excess_now:
                 continue
+            # the near rule (a larger move needs a larger excess: passes are monotone)
+            near = use_near and near_mask[v, u] != 0 and \
+                excess_down * near_cos_min <= excess_now
+            threshold = screen if near else far
             a = np.float64(ray_a[v, u])
             b = np.float64(ray_b[v, u])
             li = np.float64(k)
@@ -2049,6 +2072,7 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             if n < min_count:
                 continue
             rank = int(math.floor(quantile * (n - 1)))
+            ref = 0.0
             if monotone != 0 and use_thr and maybe_below <= rank:
                 continue    # the reference (rank-th lowest line) is surely not that low
             if monotone != 0:
@@ -2069,11 +2093,23 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
             pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
             excess_new = t - (line_start[new] + pn) - law_offset
-            if excess_now > 0 and excess_new * cos_min <= excess_now:
-                moves[changed, 0] = v
-                moves[changed, 1] = u
-                moves[changed, 2] = new
-                changed += 1
+            if not (excess_now > 0 and excess_new * cos_min <= excess_now):
+                continue
+            if near and excess_new * near_cos_min > excess_now:
+                # the law allows the move for the far rule only: is the pixel that far
+                # above its reference? (the stored depths hold every candidate line
+                # below li − far too, so the count decides it as a lone call would)
+                if monotone != 0:
+                    if _envelope_counted_line(buf32, maybe_below, rank, li, far, a, b,
+                                              line_centre, line_focal, alpha, beta, buf,
+                                              rounded_counts) == NO_LINE:
+                        continue
+                elif not li - ref > far:
+                    continue
+            moves[changed, 0] = v
+            moves[changed, 1] = u
+            moves[changed, 2] = new
+            changed += 1
     return changed
 
 

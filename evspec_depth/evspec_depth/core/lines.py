@@ -113,12 +113,13 @@ def decode_lines(tmap, latency_us, geometry, inverse_reflectance=None, prior=Non
 
 
 def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, backend=None,
-                   floor_tolerance_us=None):
+                   floor_tolerance_us=None, layer_pixels=None):
     """Decode again the pixels of each block's second depth layer with that layer's latency.
 
     ``layer``: :class:`~.latency_field.LayerField`. Updates ``line``, ``resid`` and
     ``depth`` in place; returns how many pixels changed line. ``floor_tolerance_us`` (not
     None): the redecoded pixels then take the latency floor (:func:`enforce_latency_floor`).
+    ``layer_pixels`` ((H, W) uint8 or None): set to 1 at every pixel decoded again.
     """
     from .latency_field import INVERSE_DEPTH_BIN
     g = geometry
@@ -132,7 +133,8 @@ def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, back
             g.scan_start_us, g.line_period_us, g.line_centre, g.line_focal, g.coef_alpha,
             g.coef_beta, g.ray_a, g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2,
             floor_tolerance_us is not None, float(prior.reflectance_max),
-            float(floor_tolerance_us or 0.0)))
+            float(floor_tolerance_us or 0.0),
+            layer_pixels if layer_pixels is not None else np.zeros((0, 0), np.uint8)))
     v, u = np.nonzero(np.isfinite(depth) & (depth > 0))
     b = (v // block) * nbx + u // block
     target = layer.bin[b]
@@ -152,6 +154,8 @@ def redecode_layer(tmap, depth, line, resid, layer, geometry, block, prior, back
     new_line, new_resid, new_depth = _finish_decode(tv, k, r, g, sel)
     ok = new_line >= 0
     v, u = v[ok], u[ok]
+    if layer_pixels is not None:
+        layer_pixels[v, u] = 1
     before = line[v, u].copy()
     line[v, u] = new_line[ok]
     resid[v, u] = new_resid[ok]

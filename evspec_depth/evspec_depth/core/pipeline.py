@@ -413,6 +413,7 @@ class DepthEstimator:
                 'refine_pairs': np.zeros((3, 2, width + 2), np.int32),
                 'run_row': np.empty(width, np.int32),
                 'gate': np.empty((height, width), np.uint8),
+                'layer_pixels': np.zeros((height, width), np.uint8),
                 'floor_flags': np.empty((height, width), np.uint8),
                 'floor_rows': np.empty(height, np.int32),
                 # the latency field's block rows upsampled along x, and one row of it
@@ -615,17 +616,23 @@ class DepthEstimator:
         ms['decode'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         layer_blocks = relabelled = 0
+        layer_pixels = None     # the pixels the layer decoded again: the envelope's near rule
         if c.layer_split:
             layer = lf.estimate_layer(tmap, depth0, g, self.block_model, prior,
                                       c.latency_block_px, backend=self.backend,
                                       surfaces=c.layer_surfaces)
             layer_blocks = layer.count
             if layer_blocks:
+                if fast:
+                    layer_pixels = self._buffers()['layer_pixels']
+                    layer_pixels[:] = 0
+                else:
+                    layer_pixels = np.zeros(g.shape, np.uint8)
                 # (a second surface's latency can put its pixels below the floor too)
                 relabelled = ln.redecode_layer(
                     tmap, depth0, line_int, resid, layer, g, c.latency_block_px, prior,
                     self.backend, c.pixel_floor_tolerance_us if self._floor_on(prior)
-                    else None)
+                    else None, layer_pixels)
                 if relabelled and self._gate_valid:
                     self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
@@ -637,12 +644,14 @@ class DepthEstimator:
             line_int[:early.rows_read], early.lines_read[:early.rows_read])
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
-            first = self._early_envelope(early, redo, relabelled, read_same) if fast else None
+            # (the early pass ran without the near rule: of no use where a layer is)
+            first = self._early_envelope(early, redo, relabelled, read_same) \
+                if fast and layer_pixels is None else None
             envelope_early = 0 if first is None else first[0]
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
                                          monotone=self._monotone, gate=gate,
-                                         first_pass=first)
+                                         first_pass=first, near_mask=layer_pixels)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -1022,6 +1031,7 @@ class DepthEstimator:
                 int(se.MIN_COUNT), int(g.lines), g.ray_a, g.ray_b, g.line_centre,
                 g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us,
                 g.line_start_us, float(early.prior.offset_us), float(se.COS_MIN),
+                float(se.NEAR_THRESHOLD_LINES), float(se.NEAR_COS_MIN), se._NO_GATE,
                 int(self._monotone), self._buffers()['gate'], early.envelope_moves,
                 early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE, False,
                 early.envelope_rows, envelope_to, early.envelope_count))

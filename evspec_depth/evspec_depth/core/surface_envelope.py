@@ -24,8 +24,15 @@ line, ``L_new = t − pass(new)``, must satisfy ``(L_new − a) · cos_min ≤ L
 wire (``L_now − a`` ≈ 4 µs) can then move at most one line, a dark twig (≈ 25 µs) five or
 six — a wire crossing another wire at a similar depth is not pulled onto it.
 
+Near rule: a thin object's pixel (one the layer split decoded again, ``near_mask``) only
+``near_threshold`` (1.0) to ``threshold`` (1.2) lines above its reference moves too, under
+a stricter gate, ``near_cos_min`` (0.3) for ``cos_min``: the flanks of dark bark one line
+late lie there, but so do pixels of a wall decoded right whose rounding and relief, or an
+outlier block's field, put them a line over their neighbours' — on walls the rule cost
+more than it gave, and on bright surfaces the gate refuses it (:data:`NEAR_COS_MIN`).
+
 Cost: the window is visited only for *suspect* pixels — some 8-neighbour on the same
-surface says a line more than ``threshold`` below; smooth surfaces decoded right have none.
+surface says more than its threshold below; smooth surfaces decoded right have none.
 After the first pass (numba path) only pixels within ``radius`` of a pixel that moved are
 visited: every other pixel reads exactly what it read before, so its answer (stay) is
 the same. Of those, only the previous pass's suspects and the pixels next to a move: the
@@ -39,6 +46,15 @@ from .backend import numba_kernels, resolve_backend
 RADIUS_PX = 3
 QUANTILE = 0.15
 THRESHOLD_LINES = 1.2
+NEAR_THRESHOLD_LINES = 1.0
+NEAR_COS_MIN = 0.3
+"""A pixel only 1.0–1.2 lines above its reference moves where the law allows the new line
+at cos θ ≥ 0.3 (a dark pixel: its latency excess at the current line ≥ 7.7 µs), not at
+``COS_MIN``: the flanks of dark bark one line late fall there, and so do bright surfaces
+decoded right whose own rounding and relief put them a line over their neighbours'.
+Five seeds (session 19, ``depth_eval --no-baseline``): branch 1 m 0.647 → 0.538 cm (bright
+0.577 → 0.450), its twigs' completeness 0.74 → 0.83; 1.0 for every pixel gave the branch
+the same but cost the 0.5 m wires 0.02 cm and the statue at 1 m 0.011 (README)."""
 REL_TOL = 0.1
 """Same surface: depths within 10 % (a flank 5 lines late at 1 m is ≈ 8 % off). 0.2
 let the globe's back wires and the canopy's farther leaves pull pixels onto their lines
@@ -74,7 +90,8 @@ def _pass_time_numpy(g, line, sel):
 
 
 def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_tol,
-                         min_count, law_offset, cos_min):
+                         min_count, law_offset, cos_min, near_threshold, near_cos_min,
+                         near_mask):
     height, width = line.shape
     valid = (line >= 0) & np.isfinite(depth) & (depth > 0)
     z = np.where(valid, depth, np.nan).astype(np.float64)
@@ -82,6 +99,17 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     vi, ui = np.nonzero(valid)
     zi = z[vi, ui]
     li = line[vi, ui].astype(np.float64)
+    # per pixel the near threshold for a near-mask pixel whose near gate lets it move one
+    # line down, else the far one
+    t = tmap[vi, ui].astype(np.float64)
+    excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
+    excess_down = t - _pass_time_numpy(g, np.maximum(li - 1, 0), (vi, ui)) - law_offset
+    near = np.zeros(vi.size, bool)
+    if near_mask is not None and near_threshold < threshold:
+        near = (near_mask[vi, ui] != 0) & (li >= 1) & (excess_now > 0) & (
+            excess_down * near_cos_min <= excess_now)
+    far = threshold
+    threshold = np.where(near, near_threshold, far)
     # suspects: an 8-neighbour on the same surface says more than `threshold` lines below
     suspect = np.zeros(vi.size, bool)
     for dv in (-1, 0, 1):
@@ -91,7 +119,8 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
             zj = pad[vi + radius + dv, ui + radius + du]
             c = line_at_depth(g, zj, (vi, ui))
             suspect |= _same_surface(zi, zj, rel_tol) & (li - c > threshold)
-    vi, ui, zi, li = vi[suspect], ui[suspect], zi[suspect], li[suspect]
+    vi, ui, zi, li, near = vi[suspect], ui[suspect], zi[suspect], li[suspect], near[suspect]
+    threshold = threshold[suspect]
     out = line.copy()
     if not vi.size:
         return out, 0
@@ -110,12 +139,13 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     k = np.floor(quantile * np.maximum(count - 1, 0)).astype(np.int64)
     ref = cands[np.arange(vi.size), k]
     fix = (count >= min_count) & (li - ref > threshold)
-    vi, ui, li, ref = vi[fix], ui[fix], li[fix], ref[fix]
+    vi, ui, li, ref, near = vi[fix], ui[fix], li[fix], ref[fix], near[fix]
     new = np.clip(np.floor(ref + 0.5), 0, g.lines - 1).astype(np.int64)
     t = tmap[vi, ui].astype(np.float64)
     excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
     excess_new = t - _pass_time_numpy(g, new, (vi, ui)) - law_offset
-    allowed = (excess_now > 0) & (excess_new * cos_min <= excess_now)
+    allowed = (excess_now > 0) & (excess_new * cos_min <= excess_now) & (
+        ~near | (li - ref > far) | (excess_new * near_cos_min <= excess_now))
     out[vi[allowed], ui[allowed]] = new[allowed].astype(line.dtype)
     return out, int(np.count_nonzero(allowed))
 
@@ -166,13 +196,18 @@ def warm_up_kernels(geometry):
 def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
                       quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
-                      backend=None, monotone=None, gate=None, first_pass=None):
+                      backend=None, monotone=None, gate=None, first_pass=None,
+                      near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
+                      near_mask=None):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
     lines; both updated in place (the depth of a moved pixel is that of its new integer
     line). ``tmap`` (H, W) float32 [µs since the origin]; ``law_offset_us``: the latency
     law's offset ``a`` [µs]. Returns how many pixel updates were made over all passes.
+    ``near_mask`` ((H, W) uint8 or None = no pixel): the pixels the near rule may take
+    (:data:`NEAR_COS_MIN`; the layer's re-decoded pixels), with ``near_threshold`` and
+    ``near_cos_min`` (a ``near_threshold`` ≥ ``threshold`` leaves the far rule alone).
     ``monotone`` (numba path): the :func:`line_depth_monotonicity` shortcut (None = from
     the geometry, 0 = always the exact test); ``gate`` (numba path, (H, W) uint8 or
     None): the decode's latency-law gate flags (0 = cannot move; moved pixels are set to
@@ -206,7 +241,9 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
                 g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
                 g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                int(monotone), pass_gate, moves,
+                float(near_threshold), float(near_cos_min),
+                near_mask if near_mask is not None else _NO_GATE, int(monotone), pass_gate,
+                moves,
                 suspects if iteration < last else _NO_GATE, iteration > 0,
                 first_rows if iteration == 0 else 0, line.shape[0],
                 first_moves if iteration == 0 else 0))
@@ -219,7 +256,9 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
             new, changed = _envelope_pass_numpy(line, depth, tmap, g, int(radius),
                                                 float(quantile), float(threshold),
                                                 float(rel_tol), int(min_count),
-                                                float(law_offset_us), float(cos_min))
+                                                float(law_offset_us), float(cos_min),
+                                                float(near_threshold), float(near_cos_min),
+                                                near_mask)
             if not changed:
                 break
             v, u = np.nonzero(new != line)
