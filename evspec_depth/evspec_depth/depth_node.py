@@ -54,7 +54,7 @@ except ImportError:  # pragma: no cover - depends on the installation
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'layer_surfaces', 'envelope', 'envelope_radius_px',
-                   'latency_block_px',
+                   'envelope_near', 'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
@@ -224,6 +224,9 @@ class DepthNode(Node):
                                               d.envelope_radius_px, 1, 10,
                                               'neighbours within this many pixels set the '
                                               'lower envelope [px]'),
+            'envelope_near': declare_bool(self, 'envelope_near', d.envelope_near,
+                                          'the envelope also moves thin objects\' dark '
+                                          'pixels only 1.0-1.2 lines too late'),
             'latency_block_px': declare_int(self, 'latency_block_px', d.latency_block_px, 4,
                                             128, 'block size of the latency field [px]'),
             'reflectance_max': declare_float(self, 'reflectance_max', d.reflectance_max,

@@ -203,3 +203,9 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
     changed = out['numba'][1] != out['numba far only'][1]
     assert changed.any()
     assert np.all(mask[changed] == 1)
+    # the switch: no near mask reaches the envelope, the far rule's lines
+    seen['no near'] = False
+    DepthEstimator(calib, DepthConfig(envelope_near=False)).depth_from_events(frame.events,
+                                                                              origin)
+    assert seen['mask'] is None
+    np.testing.assert_array_equal(seen['line'], out['numba far only'][1])

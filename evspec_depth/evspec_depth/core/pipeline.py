@@ -56,8 +56,9 @@ class DepthConfig:
     ``layer_surfaces`` (:func:`.latency_field.resolve_layer_surfaces`); ``envelope``: pull
     pixels decoded
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
-    surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``;
-    ``reflectance_max`` and
+    surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``,
+    with ``envelope_near`` also the layer's dark pixels only 1.0–1.2 lines too late (its
+    near rule); ``reflectance_max`` and
     ``latency_tolerance_us``: the latency floor rule; ``pixel_floor`` (+
     ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
     split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
@@ -78,6 +79,7 @@ class DepthConfig:
     layer_surfaces: bool = True
     envelope: bool = True
     envelope_radius_px: int = 3
+    envelope_near: bool = True
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     pixel_floor: bool = True
@@ -617,17 +619,19 @@ class DepthEstimator:
         t = time.perf_counter()
         layer_blocks = relabelled = 0
         layer_pixels = None     # the pixels the layer decoded again: the envelope's near rule
+        near = c.envelope and c.envelope_near
         if c.layer_split:
             layer = lf.estimate_layer(tmap, depth0, g, self.block_model, prior,
                                       c.latency_block_px, backend=self.backend,
                                       surfaces=c.layer_surfaces)
             layer_blocks = layer.count
-            if layer_blocks:
+            if layer_blocks and near:
                 if fast:
                     layer_pixels = self._buffers()['layer_pixels']
                     layer_pixels[:] = 0
                 else:
                     layer_pixels = np.zeros(g.shape, np.uint8)
+            if layer_blocks:
                 # (a second surface's latency can put its pixels below the floor too)
                 relabelled = ln.redecode_layer(
                     tmap, depth0, line_int, resid, layer, g, c.latency_block_px, prior,

@@ -48,13 +48,14 @@ QUANTILE = 0.15
 THRESHOLD_LINES = 1.2
 NEAR_THRESHOLD_LINES = 1.0
 NEAR_COS_MIN = 0.3
-"""A pixel only 1.0–1.2 lines above its reference moves where the law allows the new line
-at cos θ ≥ 0.3 (a dark pixel: its latency excess at the current line ≥ 7.7 µs), not at
-``COS_MIN``: the flanks of dark bark one line late fall there, and so do bright surfaces
-decoded right whose own rounding and relief put them a line over their neighbours'.
-Five seeds (session 19, ``depth_eval --no-baseline``): branch 1 m 0.647 → 0.538 cm (bright
-0.577 → 0.450), its twigs' completeness 0.74 → 0.83; 1.0 for every pixel gave the branch
-the same but cost the 0.5 m wires 0.02 cm and the statue at 1 m 0.011 (README)."""
+"""The near rule (module doc): a layer pixel only 1.0–1.2 lines above its reference moves
+where the law allows the new line at cos θ ≥ 0.3 (a dark pixel: a latency excess ≥ 7.7 µs
+at its current line), not at ``COS_MIN``. Five seeds (session 19, ``depth_eval``): branch
+1 m 0.647 → 0.562 cm (bright 0.577 → 0.465), its twigs' completeness 0.74 → 0.82, the
+other cells as before. The same rule for every pixel gave the branch 0.538 / 0.450 but
+moved wall pixels decoded right (branch 1 m, all lit pixels 0.522 → 0.564 cm) and the
+plane's outlier blocks; at 0.2 / 0.4 for 0.3 the wires at 1 m lost / the branch lost
+(README, section "Near rule")."""
 REL_TOL = 0.1
 """Same surface: depths within 10 % (a flank 5 lines late at 1 m is ≈ 8 % off). 0.2
 let the globe's back wires and the canopy's farther leaves pull pixels onto their lines

@@ -47,6 +47,9 @@ def add_depth_options(parser):
     radius = DepthConfig.envelope_radius_px
     parser.add_argument('--envelope-radius-px', type=int, default=radius,
                         help=f'neighbourhood of the lower envelope [px] (default {radius})')
+    parser.add_argument('--no-envelope-near', action='store_true',
+                        help='no near rule in the envelope (thin objects\' dark pixels only '
+                             '1.0-1.2 lines too late stay)')
     parser.add_argument('--no-layer-split', action='store_true',
                         help='one latency per block (faster; thin objects in front of a '
                              'wall get the wall\'s latency)')
@@ -77,6 +80,7 @@ def depth_config(args, **overrides):
                   envelope=not getattr(args, 'no_envelope', False),
                   envelope_radius_px=getattr(args, 'envelope_radius_px',
                                              DepthConfig.envelope_radius_px),
+                  envelope_near=not getattr(args, 'no_envelope_near', False),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   layer_surfaces=not getattr(args, 'no_layer_surfaces', False),
                   pixel_floor=not getattr(args, 'no_pixel_floor', False),
