@@ -488,6 +488,13 @@ INVERSE_DEPTH_BIN = 0.05
 """Width [1/m] of the inverse-depth bins of the layer split (5 % of depth at 1 m)."""
 INVERSE_DEPTH_BINS = 100
 LAYER_STEP = 2
+LAYER_MIN_VOTES = 16
+"""Pixels a block's second depth layer needs (its depth bins see ``// LAYER_STEP²`` of
+them) and its latency votes. 16 for the 20 of sessions 6–18 (session 19, five seeds,
+``depth_eval``): more of the 1–2 px twigs get their own latency — branch 1 m 0.562 →
+0.517 cm, bright 0.465 → 0.450, twigs' completeness 0.82 → 0.84 / 0.84 → 0.86, the wires
+0.000–0.002 better, every lit pixel as good or better; 12 gave the branch at 1 m 0.506 /
+0.426 but the branch at 0.5 m 0.245 → 0.260 (README, "Near rule")."""
 
 
 def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
@@ -601,7 +608,7 @@ class LayerField:
         return int(np.count_nonzero(np.isfinite(self.latency_us)))
 
 
-def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=20,
+def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=LAYER_MIN_VOTES,
                    nearer=True, backend=None, surfaces=True):
     """Latency of each block's second depth layer (:class:`LayerField`).
 
