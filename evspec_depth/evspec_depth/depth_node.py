@@ -53,7 +53,8 @@ except ImportError:  # pragma: no cover - depends on the installation
 
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
-                   'layer_split', 'layer_surfaces', 'envelope', 'envelope_radius_px',
+                   'layer_split', 'layer_surfaces', 'layer_extend', 'envelope',
+                   'envelope_radius_px',
                    'envelope_near', 'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
@@ -217,6 +218,9 @@ class DepthNode(Node):
             'layer_surfaces': declare_bool(self, 'layer_surfaces', d.layer_surfaces,
                                            'decide the second layer\'s latency per connected '
                                            'surface (row-parity roughness)'),
+            'layer_extend': declare_bool(self, 'layer_extend', d.layer_extend,
+                                         'blocks next to a layer block take its latency for '
+                                         'their few nearer pixels (thin twigs)'),
             'envelope': declare_bool(self, 'envelope', d.envelope,
                                      'pull pixels decoded lines too late (grazing flanks of '
                                      'dark surfaces) onto their surface\'s lower envelope'),

@@ -495,3 +495,64 @@ def test_counted_reference_line_equals_selecting_the_depth(estimator):
             moved += want != k.NO_LINE
     assert checked > 900 and 100 < moved < checked    # both answers, many times
     assert wide > 10                                  # the selection fallback too
+
+
+def _twig_over_a_wall(rng=None):
+    """Depth (96, 128): a wall at 1.6 m, a 2 px twig at 1.0 m crossing it diagonally.
+
+    The twig is wide enough for a layer in most blocks; where it only grazes a block it
+    leaves a few pixels there. Returns ``(depth, layer_field)`` with the layer of every
+    block holding ≥ 20 twig pixels (latency 30 µs, its reflectance term 0.5).
+    """
+    depth = np.full((96, 128), 1.6, np.float32)
+    v, u = np.mgrid[0:96, 0:128]
+    twig = np.abs(u - 1.2 * v - 8) < 1.2
+    depth[twig] = 1.0
+    if rng is not None:
+        depth[rng.random(depth.shape) < 0.05] = np.nan
+    nby, nbx = 6, 8
+    counts = np.zeros((nby, nbx), int)
+    np.add.at(counts, (v[twig] // 16, u[twig] // 16), 1)
+    has = counts >= 20
+    bins = np.where(has, int(1.0 / 1.0 / lf.INVERSE_DEPTH_BIN), -1).ravel().astype(np.int32)
+    latency = np.where(has, 30.0, np.nan).ravel()
+    inverse = np.where(has, 0.5, np.nan).ravel()
+    return depth, lf.LayerField(bins, latency, inverse), counts
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_blocks_grazed_by_a_layered_twig_take_the_layer_of_their_neighbour(backend):
+    depth, layer, counts = _twig_over_a_wall()
+    extended, n = lf.extend_layers(layer, depth, 16, 6, 8, backend=backend)
+    had = layer.bin >= 0
+    took = (extended.bin >= 0) & ~had
+    assert n == took.sum() > 0
+    grazed = ((counts > 0) & (counts < 20)).ravel()
+    # every block it extends to holds twig pixels (≥ 2 sampled ones) next to a layer block
+    assert np.all(grazed[took])
+    assert np.all(extended.latency_us[took] == 30.0) and np.all(extended.bin[took] == 20)
+    np.testing.assert_array_equal(extended.bin[had], layer.bin[had])
+    # a wall-only block never takes a layer, nor does anything without a layer nearby
+    assert not np.any(took[(counts == 0).ravel()])
+    none = lf.LayerField(np.full(48, -1, np.int32), np.full(48, np.nan), np.full(48, np.nan))
+    assert lf.extend_layers(none, depth, 16, 6, 8, backend=backend)[1] == 0
+
+
+def test_a_twig_at_another_depth_than_its_neighbours_layer_is_not_extended():
+    depth, layer, counts = _twig_over_a_wall()
+    far_layer = lf.LayerField(np.where(layer.bin >= 0, layer.bin + 6, -1).astype(np.int32),
+                              layer.latency_us, layer.inverse_reflectance)
+    for backend in BACKENDS:
+        assert lf.extend_layers(far_layer, depth, 16, 6, 8, backend=backend)[1] == 0
+
+
+def test_layer_extension_backends_agree_on_random_scenes():
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        depth, layer, _ = _twig_over_a_wall(rng)
+        depth = depth * rng.uniform(0.9, 1.1, depth.shape).astype(np.float32)
+        out = {b: lf.extend_layers(layer, depth, 16, 6, 8, backend=b) for b in BACKENDS}
+        assert out['numpy'][1] == out['numba'][1]
+        for field in ('bin', 'latency_us', 'inverse_reflectance'):
+            np.testing.assert_array_equal(getattr(out['numpy'][0], field),
+                                          getattr(out['numba'][0], field))

@@ -209,3 +209,22 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
                                                                               origin)
     assert seen['mask'] is None
     np.testing.assert_array_equal(seen['line'], out['numba far only'][1])
+
+
+def test_the_branch_lends_its_layer_to_blocks_its_twigs_only_graze(calib):
+    """The branch at 1 m: ``layer_extend`` adds layer blocks; off, the layer split alone."""
+    _numba_or_skip()
+    from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
+    from evspec_driver.core.virtual_rig import VirtualRig
+    rig = VirtualRig('branch', calib, seed=0, scene_params={'distance_m': 1.0},
+                     encode=False)
+    frame = rig.frame()
+    origin = int(frame.triggers['t'][0])
+    blocks = {}
+    for extend in (True, False):
+        for backend in ('numba', 'numpy'):
+            result = DepthEstimator(calib, DepthConfig(layer_extend=extend, backend=backend)
+                                    ).depth_from_events(frame.events, origin)
+            blocks[extend, backend] = result.stats['layer_blocks']
+    assert blocks[True, 'numba'] > blocks[False, 'numba'] > 0
+    assert abs(blocks[True, 'numba'] - blocks[True, 'numpy']) <= 1

@@ -71,8 +71,9 @@ def test_tool_flags_switch_the_envelope_and_the_layer_split_off():
     assert default.envelope and default.layer_split and default.envelope_near
     off = depth_config(parser.parse_args(['--no-envelope', '--no-layer-split']))
     assert not off.envelope and not off.layer_split and off.refine
-    near_off = depth_config(parser.parse_args(['--no-envelope-near']))
+    near_off = depth_config(parser.parse_args(['--no-envelope-near', '--no-layer-extend']))
     assert near_off.envelope and not near_off.envelope_near
+    assert near_off.layer_split and not near_off.layer_extend and default.layer_extend
 
 
 def test_pixel_depth_errors_counts_fill_and_errors_on_the_mask():

@@ -2253,6 +2253,72 @@ def second_layer(hist, min_votes, nearer, out):
 
 
 @_jit
+def extend_layer_blocks(depth, block, nbx, nby, step, inv_bin, nbins, layer_bin, has_layer,
+                        min_count, separation, tolerance, out_bin, out_source):
+    """Blocks that take an adjacent layer block's latency (``latency_field``'s extension).
+
+    A block without a layer of its own (``has_layer`` (blocks,) uint8 0) next to one
+    with it (8-neighbours) takes, for the nearest bin of its depth histogram (every
+    ``step``-th pixel, as :func:`layer_bins`) with at least ``min_count`` pixels that
+    lies at least ``separation`` bins nearer than its dominant bin (the first maximum)
+    and within ``tolerance`` bins of a neighbour's ``layer_bin``, that bin and the
+    neighbour whose bin is nearest (the first in row-major order on ties). Writes
+    ``out_bin`` / ``out_source`` (blocks,) int32 (-1 = none; the source is a block
+    index); returns how many blocks it extended to. Neighbours are read as given (no
+    chain through blocks extended in this call).
+    """
+    height, width = depth.shape
+    hist = np.zeros(nbins, np.int32)
+    count = 0
+    for b in range(nby * nbx):
+        out_bin[b] = -1
+        out_source[b] = -1
+    for by in range(nby):
+        for bx in range(nbx):
+            b = by * nbx + bx
+            if has_layer[b]:
+                continue
+            near_layer = False
+            for y in range(max(by - 1, 0), min(by + 2, nby)):
+                for x in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                    near_layer |= has_layer[y * nbx + x] != 0
+            if not near_layer:
+                continue
+            v0 = by * block
+            u0 = bx * block
+            vs = v0 + (-v0) % step
+            us = u0 + (-u0) % step
+            for v in range(vs, min(v0 + block, height), step):
+                for u in range(us, min(u0 + block, width), step):
+                    z = np.float64(depth[v, u])
+                    if z > 0.0 and z < np.inf:
+                        hist[min(int((1.0 / z) / inv_bin), nbins - 1)] += 1
+            dominant = 0
+            for i in range(nbins):
+                if hist[i] > hist[dominant]:
+                    dominant = i
+            if hist[dominant] > 0:
+                for i in range(nbins - 1, dominant + separation - 1, -1):
+                    if hist[i] < min_count:
+                        continue
+                    best = -1
+                    gap = tolerance + 1
+                    for y in range(max(by - 1, 0), min(by + 2, nby)):
+                        for x in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                            n = y * nbx + x
+                            if has_layer[n] and abs(layer_bin[n] - i) < gap:
+                                gap = abs(layer_bin[n] - i)
+                                best = n
+                    if best >= 0:
+                        out_bin[b] = i
+                        out_source[b] = best
+                        count += 1
+                        break
+            hist[:] = 0
+    return count
+
+
+@_jit
 def layer_bins(depth, block, nbx, nby, step, inv_bin, nbins, min_votes, nearer, out):
     """:func:`depth_histogram` then :func:`second_layer`, one block at a time.
 

@@ -497,6 +497,80 @@ them) and its latency votes. 16 for the 20 of sessions 6–18 (session 19, five 
 0.426 but the branch at 0.5 m 0.245 → 0.260 (README, "Near rule")."""
 
 
+LAYER_EXTEND_MIN_PIXELS = 2
+"""Sampled pixels (every ``LAYER_STEP``-th: ≈ 8 of the block's) a bin of a block without
+a layer of its own needs to take an adjacent layer block's latency (:func:`extend_layers`)."""
+LAYER_EXTEND_SEPARATION_BINS = 3
+"""That bin lies at least this many bins (0.15 m⁻¹) nearer than the block's dominant one."""
+
+
+def extend_layers(layer, depth, block, nby, nbx, backend=None):
+    """Give blocks next to a layer block that block's layer for their few nearer pixels.
+
+    A 1–2 px twig crossing a block leaves too few pixels there for a second layer of its
+    own (``LAYER_MIN_VOTES``), so the block decoded them with the wall's latency, lines
+    too late. Where such a block (no layer) has an 8-neighbour with a layer, the nearest
+    bin of its own depth histogram that holds ``LAYER_EXTEND_MIN_PIXELS`` sampled pixels,
+    lies ``LAYER_EXTEND_SEPARATION_BINS`` nearer than its dominant bin and within
+    ``SURFACE_BIN_TOLERANCE`` of a neighbour's layer bin becomes its layer, with the
+    latency and reflectance of the neighbour whose bin is nearest (the first in row-major
+    order on ties; no chains). Returns ``(LayerField, blocks extended)``.
+    """
+    nblocks = nby * nbx
+    has = ((layer.bin >= 0) & np.isfinite(layer.latency_us)).astype(np.uint8)
+    if not has.any():
+        return layer, 0
+    if resolve_backend(backend) == 'numba':
+        out_bin = np.empty(nblocks, np.int32)
+        source = np.empty(nblocks, np.int32)
+        count = int(numba_kernels().extend_layer_blocks(
+            depth, int(block), int(nbx), int(nby), LAYER_STEP, INVERSE_DEPTH_BIN,
+            INVERSE_DEPTH_BINS, layer.bin.astype(np.int32), has, LAYER_EXTEND_MIN_PIXELS,
+            LAYER_EXTEND_SEPARATION_BINS, SURFACE_BIN_TOLERANCE, out_bin, source))
+    else:
+        out_bin, source = _extend_layers_numpy(layer.bin, has, depth, block, nby, nbx)
+        count = int(np.count_nonzero(out_bin >= 0))
+    if not count:
+        return layer, 0
+    new = out_bin >= 0
+    bins = np.where(new, out_bin, layer.bin).astype(np.int32)
+    latency = layer.latency_us.copy()
+    inverse = layer.inverse_reflectance.copy()
+    latency[new] = layer.latency_us[source[new]]
+    inverse[new] = layer.inverse_reflectance[source[new]]
+    return LayerField(bins, latency, inverse), count
+
+
+def _extend_layers_numpy(layer_bin, has, depth, block, nby, nbx):
+    """:func:`extend_layers`'s blocks and sources, one block at a time (the reference)."""
+    out_bin = np.full(nby * nbx, -1, np.int32)
+    source = np.full(nby * nbx, -1, np.int32)
+    hist = depth_histogram(depth, block, nbx, nby, backend='numpy')
+    grid = has.reshape(nby, nbx)
+    for by, bx in zip(*np.nonzero(~grid.astype(bool))):
+        rows = slice(max(by - 1, 0), min(by + 2, nby))
+        cols = slice(max(bx - 1, 0), min(bx + 2, nbx))
+        if not grid[rows, cols].any():
+            continue
+        b = by * nbx + bx
+        h = hist[b]
+        if not h.any():
+            continue
+        dominant = int(np.argmax(h))
+        ys, xs = np.nonzero(grid[rows, cols])
+        neighbours = (ys + rows.start) * nbx + (xs + cols.start)      # row-major order
+        for i in range(INVERSE_DEPTH_BINS - 1, dominant + LAYER_EXTEND_SEPARATION_BINS - 1,
+                       -1):
+            if h[i] < LAYER_EXTEND_MIN_PIXELS:
+                continue
+            gaps = np.abs(layer_bin[neighbours].astype(np.int64) - i)
+            if gaps.min() <= SURFACE_BIN_TOLERANCE:
+                out_bin[b] = i
+                source[b] = neighbours[int(np.argmin(gaps))]
+                break
+    return out_bin, source
+
+
 def depth_histogram(depth, block, nbx, nby, step=LAYER_STEP, backend=None):
     """Per-block histogram (blocks, bins) of inverse depth on every ``step``-th pixel."""
     if resolve_backend(backend) == 'numba':
@@ -609,13 +683,15 @@ class LayerField:
 
 
 def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=LAYER_MIN_VOTES,
-                   nearer=True, backend=None, surfaces=True):
+                   nearer=True, backend=None, surfaces=True, extend=True):
     """Latency of each block's second depth layer (:class:`LayerField`).
 
     ``depth`` (H, W) float32 [m]: the first decode's depth (±1 line). Pixels whose
     inverse-depth bin lies within ±1 of the block's second layer vote in a second Hough;
     that layer's latency is resolved with the floor rule (and its layer neighbours), then,
-    with ``surfaces``, per connected layer surface (:func:`resolve_layer_surfaces`).
+    with ``surfaces``, per connected layer surface (:func:`resolve_layer_surfaces`); with
+    ``extend``, blocks next to a layer block with too few nearer pixels for a layer of
+    their own take its layer (:func:`extend_layers`).
     """
     nby, nbx = model.shape
     bin_votes = max(2, min_votes // (LAYER_STEP * LAYER_STEP))
@@ -649,7 +725,10 @@ def estimate_layer(tmap, depth, geometry, model, prior, block=16, min_votes=LAYE
         with np.errstate(invalid='ignore'):
             inv = prior.inverse_current(np.nan_to_num(latency)) / np.maximum(d2.ravel(), 1e-6)
         inv = np.where(np.isfinite(latency), inv, np.nan)
-    return LayerField(layer_bin, latency, inv)
+    layer = LayerField(layer_bin, latency, inv)
+    if extend:
+        layer, _ = extend_layers(layer, depth, block, nby, nbx, backend)
+    return layer
 
 
 def layer_hough(tmap, depth, geometry, block, nbx, layer_bin, backend=None):

@@ -53,7 +53,9 @@ class DepthConfig:
     and column votes); ``per_pixel_latency``: correct each pixel's latency for its own distance
     through the time-map law; ``layer_split``: a second latency per block for a second
     depth layer (a thin object in front of a wall), decided per connected layer surface with
-    ``layer_surfaces`` (:func:`.latency_field.resolve_layer_surfaces`); ``envelope``: pull
+    ``layer_surfaces`` (:func:`.latency_field.resolve_layer_surfaces`) and, with
+    ``layer_extend``, lent to adjacent blocks with too few nearer pixels for a layer of
+    their own (:func:`.latency_field.extend_layers`); ``envelope``: pull
     pixels decoded
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
     surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``,
@@ -77,6 +79,7 @@ class DepthConfig:
     per_pixel_latency: bool = True
     layer_split: bool = True
     layer_surfaces: bool = True
+    layer_extend: bool = True
     envelope: bool = True
     envelope_radius_px: int = 3
     envelope_near: bool = True
@@ -623,7 +626,7 @@ class DepthEstimator:
         if c.layer_split:
             layer = lf.estimate_layer(tmap, depth0, g, self.block_model, prior,
                                       c.latency_block_px, backend=self.backend,
-                                      surfaces=c.layer_surfaces)
+                                      surfaces=c.layer_surfaces, extend=c.layer_extend)
             layer_blocks = layer.count
             if layer_blocks and near:
                 if fast:

@@ -56,6 +56,9 @@ def add_depth_options(parser):
     parser.add_argument('--no-layer-surfaces', action='store_true',
                         help='decide each layer block\'s latency alone (the floor rule) '
                              'instead of per connected layer surface')
+    parser.add_argument('--no-layer-extend', action='store_true',
+                        help='no layer lent to adjacent blocks (1-2 px twigs in blocks '
+                             'without a layer of their own keep the wall\'s latency)')
     parser.add_argument('--reflectance-max', type=float, default=1.0,
                         help='brightest surface vs a 99 %% panel (latency floor)')
     parser.add_argument('--no-pixel-floor', action='store_true',
@@ -83,6 +86,7 @@ def depth_config(args, **overrides):
                   envelope_near=not getattr(args, 'no_envelope_near', False),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   layer_surfaces=not getattr(args, 'no_layer_surfaces', False),
+                  layer_extend=not getattr(args, 'no_layer_extend', False),
                   pixel_floor=not getattr(args, 'no_pixel_floor', False),
                   pixel_floor_tolerance_us=getattr(args, 'pixel_floor_tolerance_us',
                                                    DepthConfig.pixel_floor_tolerance_us),

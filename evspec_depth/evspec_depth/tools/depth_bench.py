@@ -189,8 +189,8 @@ def bench_scans(estimator, scans, warmup, repeats):
 
 
 LIVE_CONFIG_FIELDS = ('time_statistic', 'refine', 'outlier_filter', 'envelope', 'envelope_near',
-                      'envelope_radius_px', 'layer_split', 'reflectance_max', 'pixel_floor',
-                      'pixel_floor_tolerance_us', 'surface_support_lines')
+                      'envelope_radius_px', 'layer_split', 'layer_extend', 'reflectance_max',
+                      'pixel_floor', 'pixel_floor_tolerance_us', 'surface_support_lines')
 
 
 def node_overrides(config):
