@@ -101,11 +101,17 @@ def test_a_dark_flank_one_line_late_moves_under_the_near_rule_a_bright_one_does_
             assert fixed['loose near gate'] > fixed['near']
 
 
-@pytest.mark.parametrize('radius', [3, 5])
-def test_envelope_numpy_and_numba_agree(estimator, radius):
+@pytest.mark.parametrize('radius, cols', [(3, slice(300, 340)), (5, slice(300, 340)),
+                                          (3, slice(180, 460))])
+def test_envelope_numpy_and_numba_agree(estimator, radius, cols):
+    """Both backends, the exact test and the shortcut, with and without a near mask.
+
+    The wide patch (280 px) sends its rows through the numba path's dense-row screen,
+    whose threshold is per pixel with a near mask.
+    """
     g = estimator.geometry
     rng = np.random.default_rng(3)
-    line, depth, tmap, true, flank = _patch(g, 0.9, 28.0, 4)
+    line, depth, tmap, true, flank = _patch(g, 0.9, 28.0, 4, cols=cols)
     noisy = (true >= 0) & (rng.random(true.shape) < 0.1)
     line[noisy] += rng.integers(0, 5, np.count_nonzero(noisy)).astype(np.int32)
     v, u = np.nonzero(true >= 0)
@@ -396,7 +402,8 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     """The vectorised row screen is a superset of the scalar neighbour test, and selective.
 
     The portable rig's line falls with depth (−1); the rising case (+1: a 3 × 3 minimum,
-    neighbours nearer than the threshold depth) is checked on the same maps.
+    neighbours nearer than the threshold depth) is checked on the same maps; the
+    threshold is per pixel: the near rule's (1.0 lines) on a random half of them.
     """
     from evspec_depth.core.pipeline import DepthEstimator
     from evspec_driver.core.virtual_rig import VirtualRig
@@ -410,7 +417,9 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     line, depth = res.line_integer, est._buffers()['depth0']     # integer lines, their depths
     assert se.line_depth_monotonicity(g) == -1
     h, w = line.shape
-    bt = (line.astype(np.float64) - se.THRESHOLD_LINES - g.line_centre) / g.line_focal
+    near_mask = (np.random.default_rng(2).random((h, w)) < 0.5).astype(np.uint8)
+    threshold = np.where(near_mask == 1, se.NEAR_THRESHOLD_LINES, se.THRESHOLD_LINES)
+    bt = (line.astype(np.float64) - threshold - g.line_centre) / g.line_focal
     with np.errstate(invalid='ignore', divide='ignore'):
         z_thr = (g.coef_alpha + g.coef_beta * bt) / (g.ray_a + g.ray_b * bt)
     pad = np.pad(depth.astype(np.float64), 1, constant_values=np.nan)
@@ -430,7 +439,8 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     for v in range(1, h - 1):
         kernels._envelope_row_candidates(line, depth, v, se.THRESHOLD_LINES, g.ray_a, g.ray_b,
                                          g.line_centre, g.line_focal, g.coef_alpha,
-                                         g.coef_beta, monotone, extreme, flags)
+                                         g.coef_beta, monotone, extreme, flags,
+                                         near_mask[v], se.NEAR_THRESHOLD_LINES)
         assert np.all(flags[1:-1][keep[v, 1:-1]] == 1), f'row {v}'
         flagged += int(flags[1:-1].sum())
         needed += int(keep[v, 1:-1].sum())
