@@ -402,8 +402,8 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     """The vectorised row screen is a superset of the scalar neighbour test, and selective.
 
     The portable rig's line falls with depth (−1); the rising case (+1: a 3 × 3 minimum,
-    neighbours nearer than the threshold depth) is checked on the same maps; the
-    threshold is per pixel: the near rule's (1.0 lines) on a random half of them.
+    neighbours nearer than the threshold depth) is checked on the same maps, odd rows with
+    the near rule's 1.0 lines, even ones with 1.2.
     """
     from evspec_depth.core.pipeline import DepthEstimator
     from evspec_driver.core.virtual_rig import VirtualRig
@@ -417,8 +417,8 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     line, depth = res.line_integer, est._buffers()['depth0']     # integer lines, their depths
     assert se.line_depth_monotonicity(g) == -1
     h, w = line.shape
-    near_mask = (np.random.default_rng(2).random((h, w)) < 0.5).astype(np.uint8)
-    threshold = np.where(near_mask == 1, se.NEAR_THRESHOLD_LINES, se.THRESHOLD_LINES)
+    threshold = np.where((np.arange(h) % 2 == 1)[:, None], se.NEAR_THRESHOLD_LINES,
+                         se.THRESHOLD_LINES)
     bt = (line.astype(np.float64) - threshold - g.line_centre) / g.line_focal
     with np.errstate(invalid='ignore', divide='ignore'):
         z_thr = (g.coef_alpha + g.coef_beta * bt) / (g.ray_a + g.ray_b * bt)
@@ -437,10 +437,9 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     extreme = np.empty(w, np.float32)
     flagged = needed = 0
     for v in range(1, h - 1):
-        kernels._envelope_row_candidates(line, depth, v, se.THRESHOLD_LINES, g.ray_a, g.ray_b,
-                                         g.line_centre, g.line_focal, g.coef_alpha,
-                                         g.coef_beta, monotone, extreme, flags,
-                                         near_mask[v], se.NEAR_THRESHOLD_LINES)
+        kernels._envelope_row_candidates(line, depth, v, float(threshold[v, 0]), g.ray_a,
+                                         g.ray_b, g.line_centre, g.line_focal, g.coef_alpha,
+                                         g.coef_beta, monotone, extreme, flags)
         assert np.all(flags[1:-1][keep[v, 1:-1]] == 1), f'row {v}'
         flagged += int(flags[1:-1].sum())
         needed += int(keep[v, 1:-1].sum())

@@ -1804,18 +1804,16 @@ SCREEN_MARGIN = 1e-4
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centre,
-                             line_focal, alpha, beta, monotone, column_extreme, out,
-                             near_row, near_threshold):
+                             line_focal, alpha, beta, monotone, column_extreme, out):
     """Flag (1) the pixels of interior row ``v`` that :func:`envelope_lines` must test.
 
     A superset of those that pass its neighbour screen: a pixel there needs a decoded line
     ≥ 1, a depth > 0 and, where the threshold depth ``z_thr`` is usable, an 8-neighbour
-    beyond it. ``threshold`` [lines], or ``near_threshold`` where ``near_row`` (W,)
-    uint8 is 1 (the near rule's pixels). Here the 3 × 3 maximum (monotone < 0; minimum
-    when > 0) of the depth, centre included, is compared with ``z_thr`` computed in
-    float32 (eight AVX2 lanes) with a relative margin of ``SCREEN_MARGIN`` (the float32
-    formula is off by a few 1e-7; the scalar test's own margin is 1e-6); the edge columns
-    are always flagged. Straight loops that LLVM vectorises.
+    beyond it. Here the 3 × 3 maximum (monotone < 0; minimum when > 0) of the depth,
+    centre included, is compared with ``z_thr`` computed in float32 (eight AVX2 lanes) with
+    a relative margin of ``SCREEN_MARGIN`` (the float32 formula is off by a few 1e-7;
+    the scalar test's own margin is 1e-6); the edge columns are always flagged. Straight
+    loops that LLVM vectorises.
     """
     width = line.shape[1]
     up, row, down = depth[v - 1], depth[v], depth[v + 1]
@@ -1837,7 +1835,6 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
     a_row, b_row = ray_a[v], ray_b[v]
     f32 = np.float32
     thr32 = f32(threshold + line_centre)
-    near32 = f32(near_threshold + line_centre)
     inv_focal32, alpha32, beta32 = f32(1.0 / line_focal), f32(alpha), f32(beta)
     low32, high32 = f32(1.0 - SCREEN_MARGIN), f32(1.0 + SCREEN_MARGIN)
     for u in range(1, width - 1):
@@ -1849,7 +1846,7 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             e = left if left < mid else mid
             e = right if right < e else e
         k = lines[u]
-        bt = (np.float32(k) - (near32 if near_row[u] else thr32)) * inv_focal32
+        bt = (np.float32(k) - thr32) * inv_focal32
         z_thr = (alpha32 + beta32 * bt) / (a_row[u] + b_row[u] * bt)
         usable = (z_thr > 0.0) & (z_thr < np.inf)
         if monotone < 0:
@@ -1878,7 +1875,7 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     instead, and moves where it is more than that above its reference and the law
     allows its new line at ``near_cos_min`` — or more than ``threshold`` above it at
     ``cos_min``. Every other pixel is tested as without the near rule; the dense-row
-    screen tests the smaller threshold at every near-mask pixel.
+    screen tests the smaller threshold in rows with a near-mask pixel.
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1920,7 +1917,6 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
     far = threshold
     use_near = near_mask.size > 0 and near_threshold < threshold
     screen = min(threshold, near_threshold) if use_near else threshold
-    no_near_row = np.zeros(width, np.uint8)
     size = 2 * radius + 1
     buf = np.empty(size * size)
     buf32 = np.empty(size * size, np.float32)
@@ -1944,10 +1940,14 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
         dense = (monotone != 0 and 0 < v < height - 1
                  and opened * DENSE_ROW_DIVISOR > width)
         if dense:
-            _envelope_row_candidates(line, depth, v, far, ray_a, ray_b, line_centre,
-                                     line_focal, alpha, beta, monotone, column_extreme,
-                                     candidate, near_mask[v] if use_near else no_near_row,
-                                     screen)
+            # a row with near-rule pixels is screened with the smaller threshold
+            row_near = 0
+            if use_near:
+                for u in range(width):
+                    row_near += np.int32(near_mask[v, u])
+            _envelope_row_candidates(line, depth, v, screen if row_near else far, ray_a,
+                                     ray_b, line_centre, line_focal, alpha, beta, monotone,
+                                     column_extreme, candidate)
             if clear:
                 for u in range(width):
                     if not gated or gate[v, u]:
