@@ -163,6 +163,16 @@ def test_branch_at_1m_is_decoded_on_its_line_with_surface_decisions(calib):
     assert share[True] > 0.6 and share[True] > share[False] + 0.2
 
 
+def _branch_scan_at_1m(calib, seed):
+    """Return ``(events, origin_us)`` of the branch's first rendered scan at 1 m (numba)."""
+    _numba_or_skip()
+    from evspec_driver.core.virtual_rig import VirtualRig
+    rig = VirtualRig('branch', calib, seed=seed, scene_params={'distance_m': 1.0},
+                     encode=False)
+    frame = rig.frame()
+    return frame.events, int(frame.triggers['t'][0])
+
+
 def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_near_rule(
         calib, monkeypatch):
     """The branch at 1 m: ``redecode_layer`` marks its pixels (the envelope's near mask).
@@ -171,13 +181,8 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
     and the near rule moves integer lines of marked pixels only: the wall keeps the
     lines the far rule alone gives it.
     """
-    _numba_or_skip()
     from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
-    from evspec_driver.core.virtual_rig import VirtualRig
-    rig = VirtualRig('branch', calib, seed=3, scene_params={'distance_m': 1.0},
-                     encode=False)
-    frame = rig.frame()
-    origin = int(frame.triggers['t'][0])
+    events, origin = _branch_scan_at_1m(calib, seed=3)
     seen = {}
     redecode = se.envelope_redecode
 
@@ -195,7 +200,7 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
                                 ('numba far only', 'numba', False)):
         seen['no near'] = not near
         DepthEstimator(calib, DepthConfig(backend=backend)).depth_from_events(
-            frame.events, origin)
+            events, origin)
         out[name] = (seen['mask'], seen['line'])
     mask, mask_numpy = out['numba'][0], out['numpy'][0]
     assert mask is not None and mask.sum() > 500
@@ -205,7 +210,7 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
     assert np.all(mask[changed] == 1)
     # the switch: no near mask reaches the envelope, the far rule's lines
     seen['no near'] = False
-    DepthEstimator(calib, DepthConfig(envelope_near=False)).depth_from_events(frame.events,
+    DepthEstimator(calib, DepthConfig(envelope_near=False)).depth_from_events(events,
                                                                               origin)
     assert seen['mask'] is None
     np.testing.assert_array_equal(seen['line'], out['numba far only'][1])
@@ -213,18 +218,13 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
 
 def test_the_branch_lends_its_layer_to_blocks_its_twigs_only_graze(calib):
     """The branch at 1 m: ``layer_extend`` adds layer blocks; off, the layer split alone."""
-    _numba_or_skip()
     from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
-    from evspec_driver.core.virtual_rig import VirtualRig
-    rig = VirtualRig('branch', calib, seed=0, scene_params={'distance_m': 1.0},
-                     encode=False)
-    frame = rig.frame()
-    origin = int(frame.triggers['t'][0])
+    events, origin = _branch_scan_at_1m(calib, seed=0)
     blocks = {}
     for extend in (True, False):
         for backend in ('numba', 'numpy'):
             result = DepthEstimator(calib, DepthConfig(layer_extend=extend, backend=backend)
-                                    ).depth_from_events(frame.events, origin)
+                                    ).depth_from_events(events, origin)
             blocks[extend, backend] = result.stats['layer_blocks']
     assert blocks[True, 'numba'] > blocks[False, 'numba'] > 0
     assert abs(blocks[True, 'numba'] - blocks[True, 'numpy']) <= 1
