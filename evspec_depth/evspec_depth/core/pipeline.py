@@ -628,13 +628,12 @@ class DepthEstimator:
                                       c.latency_block_px, backend=self.backend,
                                       surfaces=c.layer_surfaces, extend=c.layer_extend)
             layer_blocks = layer.count
-            if layer_blocks and near:
-                if fast:
+            if layer_blocks:
+                if near and fast:
                     layer_pixels = self._buffers()['layer_pixels']
                     layer_pixels[:] = 0
-                else:
+                elif near:
                     layer_pixels = np.zeros(g.shape, np.uint8)
-            if layer_blocks:
                 # (a second surface's latency can put its pixels below the floor too)
                 relabelled = ln.redecode_layer(
                     tmap, depth0, line_int, resid, layer, g, c.latency_block_px, prior,

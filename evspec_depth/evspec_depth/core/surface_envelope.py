@@ -102,11 +102,11 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     li = line[vi, ui].astype(np.float64)
     # per pixel the near threshold for a near-mask pixel whose near gate lets it move one
     # line down, else the far one
-    t = tmap[vi, ui].astype(np.float64)
-    excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
-    excess_down = t - _pass_time_numpy(g, np.maximum(li - 1, 0), (vi, ui)) - law_offset
     near = np.zeros(vi.size, bool)
     if near_mask is not None and near_threshold < threshold:
+        t = tmap[vi, ui].astype(np.float64)
+        excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
+        excess_down = t - _pass_time_numpy(g, np.maximum(li - 1, 0), (vi, ui)) - law_offset
         near = (near_mask[vi, ui] != 0) & (li >= 1) & (excess_now > 0) & (
             excess_down * near_cos_min <= excess_now)
     far = threshold
