@@ -21,7 +21,7 @@ Two ambiguities remain, both resolved here:
   distance from the projector; the field takes the smallest value at or above
   ``floor − tolerance``. This holds while a surface is less than ``2T`` (≈ 36 µs) later than
   that floor — true for the lab scenes; very dark or far surfaces (a canopy's soil at 3 m)
-  break it (README, "not done").
+  break it (README, "Not done / known limits").
 """
 
 from dataclasses import dataclass
@@ -494,7 +494,7 @@ them) and its latency votes. 16 for the 20 of sessions 6–18 (session 19, five 
 ``depth_eval``): more of the 1–2 px twigs get their own latency — branch 1 m 0.562 →
 0.517 cm, bright 0.465 → 0.450, twigs' completeness 0.82 → 0.84 / 0.84 → 0.86, the wires
 0.000–0.002 better, every lit pixel as good or better; 12 gave the branch at 1 m 0.506 /
-0.426 but the branch at 0.5 m 0.245 → 0.260 (README, "Near rule")."""
+0.426 but the branch at 0.5 m 0.245 → 0.260 (doc/measurements.md, "Near rule")."""
 
 
 LAYER_EXTEND_MIN_PIXELS = 2

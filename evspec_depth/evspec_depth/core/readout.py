@@ -6,7 +6,7 @@ stamped late — a delay common to every event of that moment, tens to ~160 µs 
 depth) — and a full FIFO drops them. For structured light a late event is a wrong line:
 a dense canopy scan with OFF events enabled ran the readout at its limit for 6.4 ms of its
 13 ms and read 5.6 cm RMSE; with the OFF threshold raised (``bias_diff_off`` 221 → 150)
-its longest busy run was 0.38 ms and it read 1.0 cm (evspec_depth README, "Readout
+its longest busy run was 0.38 ms and it read 1.0 cm (doc/measurements.md, "Readout
 saturation").
 
 :class:`ReadoutMonitor` sees only the decoded stream: per µs of sensor time it counts the

@@ -55,11 +55,11 @@ at its current line), not at ``COS_MIN``. Five seeds (session 19, ``depth_eval``
 other cells as before. The same rule for every pixel gave the branch 0.538 / 0.450 but
 moved wall pixels decoded right (branch 1 m, all lit pixels 0.522 → 0.564 cm) and the
 plane's outlier blocks; at 0.2 / 0.4 for 0.3 the wires at 1 m lost / the branch lost
-(README, section "Near rule")."""
+(doc/measurements.md, "Near rule")."""
 REL_TOL = 0.1
 """Same surface: depths within 10 % (a flank 5 lines late at 1 m is ≈ 8 % off). 0.2
 let the globe's back wires and the canopy's farther leaves pull pixels onto their lines
-(session 10 sweep: README "Per-pixel latency floor")."""
+(session 10 sweep: doc/measurements.md, "Per-pixel latency floor")."""
 MIN_COUNT = 5
 ITERATIONS = 2
 COS_MIN = 0.15

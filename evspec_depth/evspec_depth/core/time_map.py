@@ -5,7 +5,7 @@ ON event (a few when it is bright, plus OFF events as it decays). The time map h
 pixel, one time [µs after the scan origin] from its ON events:
 
 - ``first``: the earliest ON event (the threshold crossing closest to the spot's passage;
-  what the measurements chose, see the README);
+  what the measurements chose: README, "Choices measured");
 - ``last``: the latest ON event;
 - ``mean``: the mean of the ON events;
 - ``robust_mean``: the mean of the ON events within ``cluster_us`` of the pixel's mean

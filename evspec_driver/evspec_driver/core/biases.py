@@ -51,9 +51,9 @@ BIAS_SPECS = {
 DEFAULT_BIASES = {name: spec.default for name, spec in BIAS_SPECS.items()}
 DENSE_SCENE_BIAS_DIFF_OFF = 150
 """``bias_diff_off`` for depth scans of a dense scene (a canopy): the Gen3.1 default (221)
-lets the OFF events saturate the 50 Mev/s readout and delay the ON events (evspec_depth
-README, "Readout saturation"); 150 halves the OFF events. Used by the canopy sample bag,
-the demo's live canopy and recommended by the stack launch file."""
+lets the OFF events saturate the 50 Mev/s readout and delay the ON events
+(evspec_depth/doc/measurements.md, "Readout saturation"); 150 halves the OFF events. Used
+by the canopy sample bag, the demo's live canopy and recommended by the stack launch file."""
 
 
 class BiasError(ValueError):

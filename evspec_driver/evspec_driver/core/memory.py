@@ -6,7 +6,7 @@ above its mmap threshold (128 kB, raised dynamically) with fresh ``mmap`` s and 
 heap top above its trim threshold, so each scan touches new pages, and each first touch
 is a page fault: ≈ 5 µs apiece on these VMs (nested paging). Building one organised
 PointCloud2 took 8.9 ms, 1 768 of its faults included, against 0.66 ms with the memory
-kept (evspec_depth/README.md, "Page faults"). :func:`retain_freed_memory` raises both
+kept (evspec_depth/doc/measurements.md, "Page faults"). :func:`retain_freed_memory` raises both
 thresholds once per process, so freed blocks are reused by the next scan: the process's
 resident size stays at its peak (+ ≈ 60 MB for depth_node and the bench's driver) in
 exchange.

@@ -375,8 +375,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
                   'scene_distance_m': scene['distance_m'],
                   'rate': 1.0 if args.rate is None else args.rate}
         if not chart:
-            # a canopy's OFF events saturate the readout at Gen3.1's default (evspec_depth
-            # README, "Readout saturation"); the sample bag is recorded with the same
+            # a canopy's OFF events saturate the readout at Gen3.1's default (evspec_depth/
+            # doc/measurements.md, "Readout saturation"); the sample bag is recorded with the same
             from evspec_driver.core.biases import DENSE_SCENE_BIAS_DIFF_OFF
             driver['bias_diff_off'] = DENSE_SCENE_BIAS_DIFF_OFF
         truth_depth, truth_labels, lit = _render_truth(calibration, scene['scene'],
@@ -408,7 +408,7 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     nodes = {'depth_node': depth, 'spectral_node': spectral}
     if not chart:
         # the canopy's brightest surfaces at the 638 nm scan laser: bark 12.5 %, the far
-        # wall 15.6 % (leaves 5-7 %): the latency floor's prior (evspec_depth README)
+        # wall 15.6 % (leaves 5-7 %): the latency floor's prior (evspec_depth/doc/measurements.md)
         depth['reflectance_max'] = CANOPY_REFLECTANCE_MAX
         nodes['segmentation_node'] = {'sync_tolerance_s': 2.0 if live else 60.0,
                                       'stream_timeout_s': 600.0}
