@@ -165,7 +165,7 @@ def test_scans_wait_for_a_state_that_arrives_after_their_close():
     assert asm.pending == 0 and asm.counters['not_scan'] == 1 and feed_scans == [[], []]
 
 
-def test_a_flash_with_its_own_state_is_dropped_at_its_trigger():
+def test_a_flash_with_its_own_state_gets_no_per_packet_work_and_is_not_a_scan():
     events, triggers = synthetic_frames(2)
     timeline = RigTimeline()
     timeline.add(0, PROJECTOR_SCAN)
@@ -175,7 +175,62 @@ def test_a_flash_with_its_own_state_is_dropped_at_its_trigger():
     scans = feed(asm, events, triggers) + asm.flush()
     assert [s.origin_us for s in scans] == [1000] and opened == [1000]
     assert asm.counters['not_scan'] == 1
-    assert timeline.known_at(1000 + PERIOD, 500) and not timeline.known_at(1000 + PERIOD, 100)
+    assert timeline.known_after(1000) and not timeline.known_after(1000 + PERIOD - 200)
+
+
+def _restore_after_a_sweep(first_arrival_us, release_between):
+    """Feed a sweep's last flash, then its restore at the next scan's trigger, state by state.
+
+    The restore is three bias states (the projector still FLASH) and the projector's SCAN,
+    all at the trigger's time, as the spectral node sends them and the sample bag holds
+    them; one arrives after each 1 ms push from ``first_arrival_us`` on;
+    ``release_between``: the node's worker also decides its pending scans after each.
+    """
+    events, triggers = synthetic_frames(3)
+    timeline = RigTimeline()
+    timeline.add(0, PROJECTOR_FLASH)                     # the sweep's last flash
+    asm = ScanAssembler(timeline=timeline)
+    restore = 1000 + PERIOD
+    scans, states = [], [PROJECTOR_FLASH] * 3 + [PROJECTOR_SCAN]
+    for lo in range(0, int(events['t'][-1]) + 1, 1000):
+        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
+        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
+        scans += asm.push(e, tr)[0]
+        if lo >= first_arrival_us and states:
+            timeline.add(restore, states.pop(0))
+            if release_between:
+                scans += asm.release_pending()
+    return scans + asm.flush(), asm
+
+
+@pytest.mark.parametrize('release_between', [False, True])
+@pytest.mark.parametrize('first_arrival_us', [16000, 32000])
+def test_the_scan_after_a_sweep_survives_its_restore_arriving_state_by_state(
+        first_arrival_us, release_between):
+    # the canopy sample's 7th scan was dropped as a flash under load: its trigger shares
+    # the effective time of the restore's states, the first three of which still say FLASH
+    # — here they arrive before its trigger is seen (16 ms) or after its close (32 ms)
+    scans, asm = _restore_after_a_sweep(first_arrival_us, release_between)
+    assert [s.origin_us for s in scans] == [1000 + PERIOD, 1000 + 2 * PERIOD]
+    assert scans[0].event_count > 2900
+    assert asm.counters['not_scan'] == 1                 # the flash at 1000
+
+
+def test_a_flash_state_that_comes_while_its_scan_is_open_still_drops_it():
+    events, triggers = synthetic_frames(2)
+    timeline = RigTimeline()
+    timeline.add(0, PROJECTOR_SCAN)
+    asm = ScanAssembler(timeline=timeline)
+    scans = []
+    for lo in range(0, int(events['t'][-1]) + 1, 1000):
+        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
+        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
+        scans += asm.push(e, tr)[0]
+        if lo == 20000:                         # its FLASH state, 2.3 ms after its trigger
+            timeline.add(1000 + PERIOD, PROJECTOR_FLASH)
+            timeline.add(1000 + PERIOD + 20_000, PROJECTOR_SCAN)   # and the next one
+    scans += asm.flush()
+    assert [s.origin_us for s in scans] == [1000] and asm.counters['not_scan'] == 1
 
 
 def test_an_empty_scan_is_counted():

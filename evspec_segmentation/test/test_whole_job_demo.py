@@ -64,3 +64,28 @@ def test_canopy_phase_replays_the_sample_bag_through_all_four_nodes(tmp_path, ro
     assert iou['leaf'] > 0.5 and iou['background'] > 0.5
     topics = canopy['output_bag_topics']
     assert topics['/segmentation/labels'] >= 1 and topics['/depth/points'] >= 1
+    # every recorded scan, the one after the sweep too (bags/masoala_canopy/README.md)
+    assert canopy['rates']['depth_images'] == 7, canopy['nodes']['evspec_depth']
+
+
+class _Diagnostics:
+    def __init__(self, values):
+        self.values = values
+
+    def diag(self, node, key, default=None):
+        return self.values.get(node, {}).get(key, default)
+
+
+def test_the_demo_waits_until_the_depth_node_took_in_every_published_packet():
+    from evspec_segmentation.tools.demo import depth_caught_up
+    driver = {'published_packets': '2981'}
+    depth = {'packets': '2975', 'lost_packets': '2', 'bad_packets': '0',
+             'geometry_mismatch': '0', 'intake_backlog_packets': '0'}
+    assert not depth_caught_up(_Diagnostics({'evspec_driver': driver, 'evspec_depth': depth}))
+    depth['lost_packets'] = '6'            # received + lost reach the published count
+    assert depth_caught_up(_Diagnostics({'evspec_driver': driver, 'evspec_depth': depth}))
+    depth['intake_backlog_packets'] = '40'           # taken in, not yet through the intake
+    assert not depth_caught_up(_Diagnostics({'evspec_driver': driver, 'evspec_depth': depth}))
+    depth['intake_backlog_packets'] = '0'
+    assert not depth_caught_up(_Diagnostics({'evspec_depth': depth}))     # no driver report
+    assert not depth_caught_up(_Diagnostics({'evspec_driver': driver}))

@@ -26,14 +26,18 @@ of the frame is blanking. :class:`ScanAssembler` cuts the stream into scans:
 Rig states (:class:`RigTimeline`) tell which projector mode held at a sensor time: a scan
 whose origin falls in a non-SCAN state (a FLASH of a spectral sweep also raises triggers)
 is dropped and counted. States and events travel on different topics, so the state that
-ends a sweep can arrive after the trigger of the first scan it covers: a trigger whose
-non-SCAN state is only *inherited* (it began more than ``missing_margin_us`` earlier and
-no later state is known yet) opens a tentative scan — no per-packet work — decided
-against the timeline again at its close; still undecided then (a reliable sample lost on
-the way waits for the writer's next heartbeat), the scan waits, at most ``PENDING_MAX`` of
-them, until a state settles it (:meth:`ScanAssembler.release_pending`, called on every
-push and by the node on every state it receives) or until ``STATE_GRACE_US`` of sensor
-time has passed (then it counts as not a scan). Time going backwards by more than
+ends a sweep can arrive after the trigger of the first scan it covers, and a rig change
+is several states of one effective time that arrive one by one (the sweep's restore: its
+bias states, the projector still FLASH, then the projector's SCAN). So a non-SCAN state
+is final for a trigger only once a state later than ``origin + missing_margin_us`` is
+known; until then the trigger opens a tentative scan — no per-packet work — decided
+against the timeline again at its close: released as soon as the state at its origin
+reads SCAN, dropped once a later state makes a non-SCAN one final. Still undecided (a
+reliable sample lost on the way waits for the writer's next heartbeat), the scan waits,
+at most ``PENDING_MAX`` of them, until a state settles it
+(:meth:`ScanAssembler.release_pending`, called on every push and by the node on every
+state it receives) or until ``STATE_GRACE_US`` of sensor time has passed (then it counts
+as not a scan). Time going backwards by more than
 ``backwards_tolerance_us`` (a bag loop, a replay restart) resets the assembler;
 :attr:`ScanAssembler.resets` counts it. Pure numpy, no ROS.
 """
@@ -132,16 +136,14 @@ class RigTimeline:
             del self._modes[0]
             del self._powers[0]
 
-    def known_at(self, t_us, margin_us=0.0):
-        """Tell whether the state at ``t_us`` is settled (not merely inherited).
+    def known_after(self, t_us):
+        """Tell whether a state later than ``t_us`` is known (the one in force is final).
 
-        Settled: the state in force began at most ``margin_us`` before ``t_us``, or a later
-        state is already known.
+        Not "a state began at ``t_us``": a rig change is several states with one effective
+        time (the sweep's restore: three bias states still FLASH, then the projector's SCAN),
+        and they arrive one by one — the first of them does not settle the moment.
         """
-        if not self._times:
-            return False
-        i = bisect.bisect_right(self._times, int(t_us)) - 1
-        return i + 1 < len(self._times) or (i >= 0 and self._times[i] >= t_us - margin_us)
+        return bisect.bisect_right(self._times, int(t_us)) < len(self._times)
 
     def clear(self):
         self._times.clear()
@@ -172,7 +174,7 @@ class _OpenScan:
     def __init__(self, origin_us, source):
         self.origin_us = int(origin_us)
         self.source = source
-        self.tentative = False      # opened in an inherited non-SCAN state (module docstring)
+        self.tentative = False      # opened in a non-SCAN state not yet final (module docstring)
         self.chunks = []
         self.tokens = []
         self.count = 0
@@ -298,7 +300,7 @@ class ScanAssembler:
         for scan in self._pending:
             if self.timeline.mode_at(scan.origin_us) == PROJECTOR_SCAN:
                 released.append(self._count_scan(scan))
-            elif self.timeline.known_at(scan.origin_us, self.missing_margin_us) or (
+            elif self._settled_not_scan(scan.origin_us) or (
                     self._last_time is not None
                     and self._last_time - scan.origin_us > self.STATE_GRACE_US):
                 self.counters['not_scan'] += 1
@@ -306,6 +308,16 @@ class ScanAssembler:
                 kept.append(scan)
         self._pending = kept
         return released
+
+    def _settled_not_scan(self, origin_us):
+        """Tell whether the non-SCAN state in force at ``origin_us`` is final.
+
+        Final once a state later than ``origin_us + missing_margin_us`` is known: until
+        then more states of the same moment may be on their way — the sweep's restore sends
+        its bias states (projector still FLASH) before the projector's SCAN, all with the
+        same effective time as the next scan's trigger.
+        """
+        return self.timeline.known_after(origin_us + self.missing_margin_us)
 
     @property
     def pending(self):
@@ -386,7 +398,7 @@ class ScanAssembler:
                 self._next_origin = synth + self.frame_period_us
             tentative = False
             if self.timeline.mode_at(boundary) != PROJECTOR_SCAN:
-                if self.timeline.known_at(boundary, self.missing_margin_us):
+                if self._settled_not_scan(boundary):
                     self.counters['not_scan'] += 1
                     continue
                 tentative = True        # the state ending a sweep may still be on its way
@@ -435,9 +447,10 @@ class ScanAssembler:
         # the chunks, joined only if someone reads Scan.events (Scan's docstring)
         done = Scan(-1, scan.origin_us, scan.source, scan.chunks, scan.t_last, scan.tokens,
                     scan.partial)
-        if scan.tentative and self.timeline.mode_at(scan.origin_us) != PROJECTOR_SCAN:
-            # decided by release_pending (every push, advance, flush): dropped if its state
-            # is settled, else it waits for the state that may still be on its way
+        if self.timeline.mode_at(scan.origin_us) != PROJECTOR_SCAN:
+            # tentative, or a FLASH state came while it was open: decided by release_pending
+            # (every push, advance, flush): dropped if its state is final, else it waits for
+            # the states of that moment that may still be on their way
             self._pending.append(done)
             if len(self._pending) > self.PENDING_MAX:
                 self._pending.pop(0)

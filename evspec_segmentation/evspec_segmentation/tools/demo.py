@@ -224,6 +224,30 @@ def _wait(condition, timeout_s, progress=None, fraction=lambda: 0.0, text=lambda
     return condition()
 
 
+def _count(value):
+    """Read a diagnostics value as an int (None when absent or not a number)."""
+    try:
+        return int(float(value))
+    except (TypeError, ValueError):
+        return None
+
+
+def depth_caught_up(observer):
+    """Tell whether depth_node has taken in every event packet driver_node published.
+
+    From their diagnostics: the depth node's received, lost and refused packets reach the
+    driver's published count, and its intake holds none waiting (the scans still queued after that
+    are the last few; the caller waits for the depth images to settle).
+    """
+    published = _count(observer.diag('evspec_driver', 'published_packets'))
+    backlog = _count(observer.diag('evspec_depth', 'intake_backlog_packets'))
+    taken = [_count(observer.diag('evspec_depth', key)) for key in
+             ('packets', 'lost_packets', 'bad_packets', 'geometry_mismatch')]
+    if published is None or backlog is None or None in taken:
+        return False
+    return sum(taken) >= published and backlog == 0
+
+
 def _image(msg):
     from evspec_depth import conversions as conv
     return np.array(conv.image_to_numpy(msg))
@@ -314,6 +338,9 @@ def _node_figures(observer):
         with observer.lock:
             values = dict(observer.diagnostics.get(node, {}))
         out[node] = {k: _number(values[k]) for k in names if k in values}
+        if node == 'evspec_depth':      # the scan assembler's counters (scans_not_scan, …)
+            out[node].update({k: _number(v) for k, v in values.items()
+                              if k.startswith('scans_')})
         if '_message' in values:
             out[node]['status'] = values['_message']
     return out
@@ -464,8 +491,11 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         else:
             _wait(lambda: observer.diag('evspec_driver', '_message') == 'source finished',
                   expected_s + 60, progress, elapsed_fraction(expected_s), stage)
-            # the depth node may still work through queued scans: wait until no new depth
-            # image came for 3 s (so every recorded scan is counted)
+            # the depth node may still work through the sweep's flood of flash packets
+            # (a loaded machine: seconds): wait until it has taken in every packet the
+            # driver published, then until no new depth image came for 3 s (so the scan
+            # after the sweep is counted)
+            _wait(lambda: depth_caught_up(observer), 60, progress, lambda: 0.92, stage)
             last = {'count': -1, 'since': time.monotonic()}
 
             def depth_settled():
