@@ -94,6 +94,21 @@ def test_without_triggers_scans_are_cut_at_the_blanking_gap():
         assert s.event_count >= 2990
 
 
+def push_by_ms(assembler, events, triggers, after=None):
+    """Push 1 ms chunks from t = 0 without flushing; ``after(lo)`` runs after each push.
+
+    Returns the scans the pushes (and whatever ``after`` returns, a list) handed on.
+    """
+    scans = []
+    for lo in range(0, int(events['t'][-1]) + 1, 1000):
+        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
+        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
+        scans += assembler.push(e, tr)[0]
+        if after is not None:
+            scans += after(lo) or []
+    return scans
+
+
 def test_flash_states_are_not_scans_and_time_going_back_resets():
     events, triggers = synthetic_frames(3)
     timeline = RigTimeline()
@@ -141,11 +156,7 @@ def test_scans_wait_for_a_state_that_arrives_after_their_close():
     timeline = RigTimeline()
     timeline.add(0, PROJECTOR_FLASH)
     asm = ScanAssembler(timeline=timeline)
-    scans = []
-    for lo in range(0, int(events['t'][-1]) + 1, 1000):
-        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
-        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
-        scans += asm.push(e, tr)[0]
+    scans = push_by_ms(asm, events, triggers)
     assert scans == [] and asm.pending == 3 and asm.counters['not_scan'] == 0
     timeline.add(1000, PROJECTOR_SCAN)          # the lost sample, repaired at last
     released = asm.release_pending()
@@ -190,16 +201,14 @@ def _restore_after_a_sweep(first_arrival_us, release_between):
     timeline = RigTimeline()
     timeline.add(0, PROJECTOR_FLASH)                     # the sweep's last flash
     asm = ScanAssembler(timeline=timeline)
-    restore = 1000 + PERIOD
-    scans, states = [], [PROJECTOR_FLASH] * 3 + [PROJECTOR_SCAN]
-    for lo in range(0, int(events['t'][-1]) + 1, 1000):
-        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
-        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
-        scans += asm.push(e, tr)[0]
+    states = [PROJECTOR_FLASH] * 3 + [PROJECTOR_SCAN]
+
+    def arrive(lo):
         if lo >= first_arrival_us and states:
-            timeline.add(restore, states.pop(0))
-            if release_between:
-                scans += asm.release_pending()
+            timeline.add(1000 + PERIOD, states.pop(0))
+            return asm.release_pending() if release_between else []
+
+    scans = push_by_ms(asm, events, triggers, arrive)
     return scans + asm.flush(), asm
 
 
@@ -221,15 +230,13 @@ def test_a_flash_state_that_comes_while_its_scan_is_open_still_drops_it():
     timeline = RigTimeline()
     timeline.add(0, PROJECTOR_SCAN)
     asm = ScanAssembler(timeline=timeline)
-    scans = []
-    for lo in range(0, int(events['t'][-1]) + 1, 1000):
-        e = events[(events['t'] >= lo) & (events['t'] < lo + 1000)]
-        tr = triggers[(triggers['t'] >= lo) & (triggers['t'] < lo + 1000)]
-        scans += asm.push(e, tr)[0]
+
+    def arrive(lo):
         if lo == 20000:                         # its FLASH state, 2.3 ms after its trigger
             timeline.add(1000 + PERIOD, PROJECTOR_FLASH)
             timeline.add(1000 + PERIOD + 20_000, PROJECTOR_SCAN)   # and the next one
-    scans += asm.flush()
+
+    scans = push_by_ms(asm, events, triggers, arrive) + asm.flush()
     assert [s.origin_us for s in scans] == [1000] and asm.counters['not_scan'] == 1
 
 
