@@ -236,8 +236,9 @@ def depth_caught_up(observer):
     """Tell whether depth_node has taken in every event packet driver_node published.
 
     From their diagnostics: the depth node's received, lost and refused packets reach the
-    driver's published count, and its intake holds none waiting (the scans still queued after that
-    are the last few; the caller waits for the depth images to settle).
+    driver's published count, and its intake holds none waiting (the scans still queued
+    after that are the last few; the caller waits for the depth images to settle). Packets
+    lost after the last one received are never counted: the caller's wait is bounded.
     """
     published = _count(observer.diag('evspec_driver', 'published_packets'))
     backlog = _count(observer.diag('evspec_depth', 'intake_backlog_packets'))
