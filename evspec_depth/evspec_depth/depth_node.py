@@ -54,10 +54,10 @@ except ImportError:  # pragma: no cover - depends on the installation
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'layer_surfaces', 'layer_extend', 'envelope',
-                   'envelope_radius_px',
-                   'envelope_near', 'latency_block_px',
+                   'envelope_radius_px', 'envelope_near', 'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
+"""The DepthConfig fields that are depth_node parameters settable while it runs."""
 CLOCK_JUMP_NS = 1_000_000_000     # node clock going back this much = bag loop
 THROTTLE_S = 5.0
 INTAKE_PACKETS = 4000             # 4 s of 1 ms packets

@@ -958,7 +958,7 @@ class DepthEstimator:
     def refine_finish(self, line_int, min_support, early=None, unchanged=False):
         """Sub-line fit (when ``refine``), support filter and triangulation in one kernel.
 
-        The numba counterpart of :func:`.lines.lines_read` + :meth:`finalize` (the same
+        The numba counterpart of :func:`.lines.refine_lines` + :meth:`finalize` (the same
         results). Returns ``(line float32 (H, W), depth float32 (H, W) [m], rejected
         pixels, valid pixels, decoded pixels, rows finished early)`` (decoded: ``line_int
         ≥ 0``, counted in the kernel's last pass over each row rather than in a
@@ -1030,17 +1030,13 @@ class DepthEstimator:
             if early.envelope_moves is None:
                 early.envelope_moves = np.empty((early.line_int.size, 3), np.int32)
                 early.envelope_suspects = np.zeros(early.line_int.shape, np.uint8)
-            g = self.geometry
-            early.envelope_count = int(numba_kernels().envelope_lines_rows(
-                early.line_int, self._buffers()['depth0'], tmap, int(c.envelope_radius_px),
-                float(se.QUANTILE), float(se.THRESHOLD_LINES), float(se.REL_TOL),
-                int(se.MIN_COUNT), int(g.lines), g.ray_a, g.ray_b, g.line_centre,
-                g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us,
-                g.line_start_us, float(early.prior.offset_us), float(se.COS_MIN),
-                float(se.NEAR_THRESHOLD_LINES), float(se.NEAR_COS_MIN), se._NO_GATE,
-                int(self._monotone), self._buffers()['gate'], early.envelope_moves,
-                early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE, False,
-                early.envelope_rows, envelope_to, early.envelope_count))
+            early.envelope_count = se.envelope_pass_rows(
+                early.line_int, self._buffers()['depth0'], tmap, self.geometry,
+                early.prior.offset_us, self._monotone, self._buffers()['gate'],
+                early.envelope_moves,
+                early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE,
+                row_from=early.envelope_rows, row_to=envelope_to,
+                first_move=early.envelope_count, radius=c.envelope_radius_px)
             early.envelope_rows = envelope_to
         lag = c.refine_half_window if c.refine else 0
         step_to = rows if lag else rows - 1

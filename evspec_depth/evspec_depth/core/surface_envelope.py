@@ -194,6 +194,31 @@ def warm_up_kernels(geometry):
     kernels.envelope_region(moves, 0, 1, flags, flags, flags.copy())
 
 
+def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gate, moves,
+                       suspects, later_pass=False, row_from=0, row_to=None, first_move=0,
+                       radius=RADIUS_PX, quantile=QUANTILE, threshold=THRESHOLD_LINES,
+                       rel_tol=REL_TOL, min_count=MIN_COUNT, cos_min=COS_MIN,
+                       near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
+                       near_mask=None):
+    """One envelope pass over rows ``[row_from, row_to)`` with the numba kernel, moves not applied.
+
+    The arguments of :func:`envelope_redecode` (``gate``, ``suspects``: (H, W) uint8 or
+    ``_NO_GATE``); ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` from row
+    ``first_move`` on; ``later_pass``: a pass after the first (its suspect flags are
+    cleared where it visits). Returns the moves so far. Row ranges called in order give
+    one whole pass while the rows they read do not change (``envelope_lines_rows``).
+    """
+    g = geometry
+    return int(numba_kernels().envelope_lines_rows(
+        line, depth, tmap, int(radius), float(quantile), float(threshold), float(rel_tol),
+        int(min_count), int(g.lines), g.ray_a, g.ray_b, g.line_centre, g.line_focal,
+        g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us, g.line_start_us,
+        float(law_offset_us), float(cos_min), float(near_threshold), float(near_cos_min),
+        near_mask if near_mask is not None else _NO_GATE, int(monotone), gate, moves,
+        suspects, bool(later_pass), int(row_from),
+        line.shape[0] if row_to is None else int(row_to), int(first_move)))
+
+
 def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_PX,
                       quantile=QUANTILE, threshold=THRESHOLD_LINES, rel_tol=REL_TOL,
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
@@ -237,17 +262,14 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         suspects = np.zeros(line.shape, np.uint8) if int(iterations) > 1 else _NO_GATE
     for iteration in range(int(iterations)):
         if use_numba:
-            changed = int(numba_kernels().envelope_lines_rows(
-                line, depth, tmap, int(radius), float(quantile), float(threshold),
-                float(rel_tol), int(min_count), int(g.lines), g.ray_a, g.ray_b,
-                g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.phase_even_us,
-                g.phase_odd_us, g.line_start_us, float(law_offset_us), float(cos_min),
-                float(near_threshold), float(near_cos_min),
-                near_mask if near_mask is not None else _NO_GATE, int(monotone), pass_gate,
-                moves,
-                suspects if iteration < last else _NO_GATE, iteration > 0,
-                first_rows if iteration == 0 else 0, line.shape[0],
-                first_moves if iteration == 0 else 0))
+            changed = envelope_pass_rows(
+                line, depth, tmap, g, law_offset_us, monotone, pass_gate, moves,
+                suspects if iteration < last else _NO_GATE, later_pass=iteration > 0,
+                row_from=first_rows if iteration == 0 else 0,
+                first_move=first_moves if iteration == 0 else 0, radius=radius,
+                quantile=quantile, threshold=threshold, rel_tol=rel_tol,
+                min_count=min_count, cos_min=cos_min, near_threshold=near_threshold,
+                near_cos_min=near_cos_min, near_mask=near_mask)
             if not changed:
                 break
             numba_kernels().envelope_apply(moves, changed, line, depth, decode_gate,

@@ -188,17 +188,14 @@ def bench_scans(estimator, scans, warmup, repeats):
     }
 
 
-LIVE_CONFIG_FIELDS = ('time_statistic', 'refine', 'outlier_filter', 'envelope', 'envelope_near',
-                      'envelope_radius_px', 'layer_split', 'layer_extend', 'reflectance_max',
-                      'pixel_floor', 'pixel_floor_tolerance_us', 'surface_support_lines')
-
-
 def node_overrides(config):
-    """depth_node parameters that give it the timed part's pipeline options."""
+    """depth_node parameters that give it the timed part's pipeline options (all of them)."""
     from rclpy.parameter import Parameter
+
+    from evspec_depth.depth_node import LIVE_PARAMETERS
     if config is None:
         return []
-    return [Parameter(name, value=getattr(config, name)) for name in LIVE_CONFIG_FIELDS]
+    return [Parameter(name, value=getattr(config, name)) for name in LIVE_PARAMETERS]
 
 
 def live_latency(scene, distance_m, seconds, rate=1.0, separate_driver=True,

@@ -224,14 +224,6 @@ def _wait(condition, timeout_s, progress=None, fraction=lambda: 0.0, text=lambda
     return condition()
 
 
-def _count(value):
-    """Read a diagnostics value as an int (None when absent or not a number)."""
-    try:
-        return int(float(value))
-    except (TypeError, ValueError):
-        return None
-
-
 def depth_caught_up(observer):
     """Tell whether depth_node has taken in every event packet driver_node published.
 
@@ -240,12 +232,13 @@ def depth_caught_up(observer):
     after that are the last few; the caller waits for the depth images to settle). Packets
     lost after the last one received are never counted: the caller's wait is bounded.
     """
-    published = _count(observer.diag('evspec_driver', 'published_packets'))
-    backlog = _count(observer.diag('evspec_depth', 'intake_backlog_packets'))
-    taken = [_count(observer.diag('evspec_depth', key)) for key in
-             ('packets', 'lost_packets', 'bad_packets', 'geometry_mismatch')]
-    if published is None or backlog is None or None in taken:
-        return False
+    published, backlog, *taken = [
+        _number(observer.diag(node, key)) for node, key in (
+            ('evspec_driver', 'published_packets'), ('evspec_depth', 'intake_backlog_packets'),
+            ('evspec_depth', 'packets'), ('evspec_depth', 'lost_packets'),
+            ('evspec_depth', 'bad_packets'), ('evspec_depth', 'geometry_mismatch'))]
+    if not all(isinstance(v, int) for v in [published, backlog] + taken):
+        return False        # a count not reported (yet)
     return sum(taken) >= published and backlog == 0
 
 
