@@ -106,6 +106,11 @@ SPIN_POLL_S = 0.1
 node within it (a signal's Python handler runs only once the executor's wait returns)."""
 
 
+TEARDOWN_REPORT_S = 10.0
+"""A node still tearing down (or exiting) this long after its loop ended prints every
+thread's stack [s]."""
+
+
 class _StopRequest:
     """SIGINT / SIGTERM handler: the first asks the main loop to stop, a second interrupts.
 
@@ -190,6 +195,9 @@ def run_node(node_factory, args=None, program=None):
         if rclpy.ok() and not stop.requested:
             raise
     finally:
+        # a teardown (or the interpreter's exit after it) that hangs writes every thread's
+        # stack to stderr once, so the log says where
+        faulthandler.dump_traceback_later(TEARDOWN_REPORT_S, exit=False)
         executor.shutdown()
         if node is not None:
             node.destroy_node()

@@ -16,3 +16,48 @@ def test_demo_records_the_live_rig_without_loss(tmp_path, ros_env):
     assert set(recorded['topics']) == {'/events', '/rig_state', '/camera_info',
                                        '/projector/camera_info'}
     assert (tmp_path / 'demo_bag' / 'metadata.yaml').exists()
+
+
+# a stand-in node: notes its SIGINT in a shared file, then exits 0 (or, "stubborn", ignores it)
+_CHILD = '''
+import signal, sys, time
+name, notes, stubborn = sys.argv[1], sys.argv[2], sys.argv[3] == '1'
+def on_sigint(*_):
+    with open(notes, 'a') as f:
+        f.write(name + '\\n')
+    if not stubborn:
+        sys.exit(0)
+signal.signal(signal.SIGINT, on_sigint)
+print('ready', flush=True)
+time.sleep(60)
+'''
+
+
+def test_stop_takes_the_processes_down_one_by_one_last_started_first(tmp_path):
+    from evspec_driver.tools.demo import _stop
+    notes = tmp_path / 'sigints.txt'
+    processes = {}
+    for name, stubborn in (('recorder', '0'), ('stubborn', '1'), ('consumer', '0'),
+                           ('source', '0')):
+        processes[name] = subprocess.Popen(
+            [sys.executable, '-c', _CHILD, name, str(notes), stubborn],
+            stdout=subprocess.PIPE, text=True)
+        assert processes[name].stdout.readline().strip() == 'ready'   # handler installed
+    exit_s = {}
+    codes = _stop(processes, exit_s, timeout_s=1.0)
+    for process in processes.values():
+        process.stdout.close()
+    assert notes.read_text().split() == ['source', 'consumer', 'stubborn', 'recorder']
+    assert codes['source'] == codes['consumer'] == codes['recorder'] == 0
+    # the one that ignored SIGINT: its code says that it was the demo that aborted it
+    assert codes['stubborn'] == '-6 (still running 1 s after SIGINT: SIGABRT sent)'
+    assert set(exit_s) == set(processes) and exit_s['stubborn'] >= 1.0
+
+
+def test_log_tail_reads_the_end_of_a_log_or_says_why_there_is_none(tmp_path):
+    from evspec_driver.tools.demo import _log_tail
+    log = tmp_path / 'driver_node.log'
+    log.write_bytes(b'ready\n' + b'x' * 1000 + b'\nFatal Python error: Aborted\n')
+    assert _log_tail(log, chars=40).endswith('Fatal Python error: Aborted')
+    assert len(_log_tail(log, chars=40)) <= 40
+    assert _log_tail(tmp_path / 'missing.log').startswith('(no log: ')

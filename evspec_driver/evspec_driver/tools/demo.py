@@ -40,6 +40,7 @@ NODES = {
 DISTRIBUTIONS = ('ros-jazzy-rclpy', 'ros-jazzy-rmw-fastrtps-cpp', 'ros-jazzy-common-interfaces',
                  'numpy', 'opencv-python-headless', 'open3d-cpu', 'rosbags', 'mcap', 'pytest',
                  'numba')
+STOP_TIMEOUT_S = 20.0    # a node's time to exit after SIGINT before SIGABRT
 RECORDED_TOPICS = ('events', 'rig_state', 'camera_info', 'projector/camera_info')
 
 
@@ -122,26 +123,44 @@ def _bag_summary(bag):
 
 
 def _log_tail(path, chars=500):
-    return path.read_bytes()[-chars:].decode(errors='replace').strip()
+    """Return the last ``chars`` characters of a node's log (or why there is none)."""
+    try:
+        return path.read_bytes()[-chars:].decode(errors='replace').strip()
+    except OSError as error:
+        return f'(no log: {error})'
 
 
-def _stop(processes):
-    for process in processes.values():
+def _stop(processes, exit_s=None, timeout_s=STOP_TIMEOUT_S):
+    """Stop the processes one after another, the last started first; return exit codes.
+
+    Each gets SIGINT and, once it has exited, the one started before it (the source before
+    its consumers, a recorder after what it records): a node then tears down while
+    its peers are still there. Stopped all at once, every participant destroys its
+    endpoints while the others' leave — the window of Fast DDS's destruction deadlocks
+    (eProsima/Fast-DDS#6193, #6502), and one CI run here saw driver_node not exit.
+    ``exit_s``, a dict when given, receives each process's seconds from its SIGINT to its
+    exit.
+    """
+    codes = {}
+    for name, process in reversed(processes.items()):
+        sent = time.monotonic()
         if process.poll() is None:
             process.send_signal(signal.SIGINT)
-    codes = {}
-    for name, process in processes.items():
         try:
-            codes[name] = process.wait(timeout=20)
+            codes[name] = process.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             # a node that ignores Ctrl-C: SIGABRT first, so that its faulthandler (run_node)
-            # writes every thread's stack to its log — then kill it
+            # writes every thread's stack to its log — then kill it. The code says so: a
+            # bare -6 would read like a crash of the node's own
             process.send_signal(signal.SIGABRT)
             try:
-                codes[name] = process.wait(timeout=5)
+                code = process.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 process.kill()
-                codes[name] = process.wait()
+                code = process.wait()
+            codes[name] = f'{code} (still running {timeout_s:g} s after SIGINT: SIGABRT sent)'
+        if exit_s is not None:
+            exit_s[name] = round(time.monotonic() - sent, 2)
     return codes
 
 

@@ -208,9 +208,14 @@ def _start(package, exe, params, env, log_path):
     return subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
-def _stop_all(processes):
+def _stop_all(processes, exit_s):
     from evspec_driver.tools.demo import _stop
-    return _stop(processes)
+    return _stop(processes, exit_s)
+
+
+def _log_tail(path):
+    from evspec_driver.tools.demo import _log_tail as driver_log_tail
+    return driver_log_tail(path, chars=3000)
 
 
 def _wait(condition, timeout_s, progress=None, fraction=lambda: 0.0, text=lambda: ''):
@@ -525,7 +530,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         summary['error'] = str(error)
     finally:
         observer.close()
-        codes = _stop_all(processes)
+        summary['exit_s'] = {}
+        codes = _stop_all(processes, summary['exit_s'])
         summary['exit_codes'] = codes
     summary['output_bag'] = str(bag_out)
     try:
@@ -539,6 +545,10 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
     if bad_exit:
         ok = False
         summary.setdefault('error', f'processes exited with {bad_exit} (logs in {log_dir})')
+        # the logs' ends (a native crash's stacks from faulthandler) travel with the summary:
+        # a CI machine's temporary folder is gone by the time anyone reads them
+        summary['failure_logs'] = {k: _log_tail(log_dir / f'{name}_{k}.log')
+                                   for k in bad_exit}
     summary['ok'] = ok
     return summary
 
@@ -617,6 +627,9 @@ def main(argv=None):
     summary['load_average_end'] = list(os.getloadavg())
     summary['ok'] = all(p['ok'] for p in summary['phases'].values())
     (out / 'summary.json').write_text(json.dumps(summary, indent=1))
+    for phase, result in summary['phases'].items():
+        for process, tail in result.get('failure_logs', {}).items():
+            print(f'--- {phase}: end of {process} log ---\n{tail}', file=sys.stderr)
     for phase, result in summary['phases'].items():
         depth = result.get('depth_vs_ground_truth') or {}
         line = (f'{phase}: {result.get("rates", {}).get("depth_images", 0)} depth images, '
