@@ -1,6 +1,7 @@
 """The main job so far: `make demo` runs real nodes on real DDS and records a lossless bag."""
 
 import json
+import signal
 import subprocess
 import sys
 
@@ -18,14 +19,17 @@ def test_demo_records_the_live_rig_without_loss(tmp_path, ros_env):
     assert (tmp_path / 'demo_bag' / 'metadata.yaml').exists()
 
 
-# a stand-in node: notes its SIGINT in a shared file, then exits 0 (or, "stubborn", ignores it)
+# a stand-in node: notes its SIGINT in a shared file, then exits 0 (mode 0), ignores it
+# (1: "stubborn") or aborts itself (2: a crash at teardown)
 _CHILD = '''
-import signal, sys, time
-name, notes, stubborn = sys.argv[1], sys.argv[2], sys.argv[3] == '1'
+import os, signal, sys, time
+name, notes, mode = sys.argv[1], sys.argv[2], sys.argv[3]
 def on_sigint(*_):
     with open(notes, 'a') as f:
         f.write(name + '\\n')
-    if not stubborn:
+    if mode == '2':
+        os.abort()
+    if mode == '0':
         sys.exit(0)
 signal.signal(signal.SIGINT, on_sigint)
 print('ready', flush=True)
@@ -37,20 +41,23 @@ def test_stop_takes_the_processes_down_one_by_one_last_started_first(tmp_path):
     from evspec_driver.tools.demo import _stop
     notes = tmp_path / 'sigints.txt'
     processes = {}
-    for name, stubborn in (('recorder', '0'), ('stubborn', '1'), ('consumer', '0'),
-                           ('source', '0')):
+    for name, mode in (('recorder', '0'), ('stubborn', '1'), ('crashing', '2'),
+                       ('consumer', '0'), ('source', '0')):
         processes[name] = subprocess.Popen(
-            [sys.executable, '-c', _CHILD, name, str(notes), stubborn],
-            stdout=subprocess.PIPE, text=True)
+            [sys.executable, '-c', _CHILD, name, str(notes), mode],
+            stdout=subprocess.PIPE, text=True, cwd=tmp_path)    # (a core file lands there)
         assert processes[name].stdout.readline().strip() == 'ready'   # handler installed
     exit_s = {}
     codes = _stop(processes, exit_s, timeout_s=1.0)
     for process in processes.values():
         process.stdout.close()
-    assert notes.read_text().split() == ['source', 'consumer', 'stubborn', 'recorder']
+    assert notes.read_text().split() == ['source', 'consumer', 'crashing', 'stubborn',
+                                         'recorder']
     assert codes['source'] == codes['consumer'] == codes['recorder'] == 0
-    # the one that ignored SIGINT: its code says that it was the demo that aborted it
+    # the one that ignored SIGINT: its code says that it was the demo that aborted it;
+    # the one that aborted by itself keeps its bare signal code
     assert codes['stubborn'] == '-6 (still running 1 s after SIGINT: SIGABRT sent)'
+    assert codes['crashing'] == -signal.SIGABRT
     assert set(exit_s) == set(processes) and exit_s['stubborn'] >= 1.0
 
 
