@@ -246,3 +246,45 @@ def test_bad_input_exits_with_one_clear_line(params, expected, tmp_path, ros_env
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith('driver_node: ') and expected in lines[0], \
         result.stderr
+
+
+SAMPLE_BAG = Path(__file__).resolve().parents[2] / 'bags' / 'masoala_canopy'
+
+
+@pytest.mark.skipif(not (SAMPLE_BAG / 'metadata.yaml').exists(),
+                    reason='bags/masoala_canopy not generated (python bags/generate_bags.py)')
+@pytest.mark.parametrize('streaming_s', [1.0, 4.0])
+def test_ctrl_c_mid_replay_stops_the_driver_and_its_subscriber_at_once(streaming_s, tmp_path,
+                                                                       ros_env):
+    # one SIGINT to both while packets flow: each tears down while the other leaves (the
+    # CI run after session 20 saw a driver_node not exit after a demo); both exit 0 and the
+    # recording holds what came before
+    import signal
+    from ament_index_python.packages import get_package_prefix
+    lib = Path(get_package_prefix('evspec_driver')) / 'lib' / 'evspec_driver'
+    logs = {name: open(tmp_path / f'{name}.log', 'wb') for name in ('recorder', 'driver')}
+    recorder = subprocess.Popen([str(lib / 'bag_record'), '--out', str(tmp_path / 'rec'),
+                                 '--topics', 'events', 'rig_state'], env=ros_env,
+                                stdout=logs['recorder'], stderr=subprocess.STDOUT)
+    driver_process = subprocess.Popen(
+        [str(lib / 'driver_node'), '--ros-args', '-p', 'backend:=bag',
+         '-p', f'input_path:={SAMPLE_BAG}', '-p', 'wait_for_subscribers:=1'],
+        env=ros_env, stdout=logs['driver'], stderr=subprocess.STDOUT)
+    try:
+        time.sleep(2.0 + streaming_s)      # start-up, discovery, then packets flowing
+        for process in (driver_process, recorder):
+            process.send_signal(signal.SIGINT)
+        codes = [process.wait(timeout=20) for process in (driver_process, recorder)]
+    finally:
+        for process in (driver_process, recorder):
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        for log in logs.values():
+            log.close()
+    output = {name: (tmp_path / f'{name}.log').read_text(errors='replace')[-2000:]
+              for name in logs}
+    assert codes == [0, 0], output
+    with bags.BagReader(tmp_path / 'rec') as reader:
+        counts = {info.name: info.count for info in reader.topics()}
+    assert counts.get('/events', 0) > 0, (counts, output)

@@ -69,3 +69,34 @@ def test_a_signal_stops_the_loop_and_the_node_goes_before_the_context(case, ros_
     assert result.returncode == 0, result.stderr
     assert 'destroy_node with context ok=True' in result.stdout, result.stdout
     assert 'after the signal: 0 more waits; context ok=False' in result.stdout, result.stdout
+
+
+SLOW_TEARDOWN = '''
+import sys
+import time
+from rclpy.node import Node
+import evspec_driver.ros_utils as ros_utils
+
+class SlowToGo(Node):
+    def __init__(self):
+        super().__init__('slow_teardown_probe')
+
+    def destroy_node(self):
+        time.sleep(1.5)       # a teardown stuck (in DDS, say) past the report time
+        return super().destroy_node()
+
+ros_utils.TEARDOWN_REPORT_S = 0.3
+import os, signal, threading
+threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+sys.exit(ros_utils.run_node(SlowToGo, program='probe'))
+'''
+
+
+def test_a_teardown_that_hangs_prints_every_threads_stack(ros_env):
+    # the log of a node that does not exit then says where it is stuck (a CI machine's
+    # logs are all there is); the node still exits 0 once the teardown is done
+    result = subprocess.run([sys.executable, '-c', SLOW_TEARDOWN], env=ros_env,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert 'most recent call first' in result.stderr, result.stderr
+    assert 'in destroy_node' in result.stderr, result.stderr
