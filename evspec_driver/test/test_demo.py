@@ -47,8 +47,7 @@ def test_stop_takes_the_processes_down_one_by_one_last_started_first(tmp_path):
             [sys.executable, '-c', _CHILD, name, str(notes), mode],
             stdout=subprocess.PIPE, text=True, cwd=tmp_path)    # (a core file lands there)
         assert processes[name].stdout.readline().strip() == 'ready'   # handler installed
-    exit_s = {}
-    codes = _stop(processes, exit_s, timeout_s=1.0)
+    codes, exit_s = _stop(processes, timeout_s=1.0)
     for process in processes.values():
         process.stdout.close()
     assert notes.read_text().split() == ['source', 'consumer', 'crashing', 'stubborn',

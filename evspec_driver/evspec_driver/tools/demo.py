@@ -130,18 +130,19 @@ def _log_tail(path, chars=500):
         return f'(no log: {error})'
 
 
-def _stop(processes, exit_s=None, timeout_s=STOP_TIMEOUT_S):
-    """Stop the processes one after another, the last started first; return exit codes.
+def _stop(processes, timeout_s=STOP_TIMEOUT_S):
+    """Stop the processes one after another, the last started first.
+
+    Returns ``(codes, exit_s)``: each process's exit code, and its seconds from its SIGINT
+    to its exit.
 
     Each gets SIGINT and, once it has exited, the one started before it (the source before
     its consumers, a recorder after what it records): a node then tears down while
     its peers are still there. Stopped all at once, every participant destroys its
     endpoints while the others' leave — the window of Fast DDS's destruction deadlocks
     (eProsima/Fast-DDS#6193, #6502), and one CI run here saw driver_node not exit.
-    ``exit_s``, a dict when given, receives each process's seconds from its SIGINT to its
-    exit.
     """
-    codes = {}
+    codes, exit_s = {}, {}
     for name, process in reversed(processes.items()):
         sent = time.monotonic()
         if process.poll() is None:
@@ -159,9 +160,8 @@ def _stop(processes, exit_s=None, timeout_s=STOP_TIMEOUT_S):
                 process.kill()
                 code = process.wait()
             codes[name] = f'{code} (still running {timeout_s:g} s after SIGINT: SIGABRT sent)'
-        if exit_s is not None:
-            exit_s[name] = round(time.monotonic() - sent, 2)
-    return codes
+        exit_s[name] = round(time.monotonic() - sent, 2)
+    return codes, exit_s
 
 
 def main(argv=None):
@@ -208,12 +208,13 @@ def main(argv=None):
           flush=True)
     expected = set(NODES)       # each node reports under its package's name
     reporting, in_graph, driver = _watch_graph(args.domain_id, expected, args.seconds)
-    codes = _stop(processes)
+    codes, exit_s = _stop(processes)
     silent = {exe for package, exe in NODES.items() if package not in reporting}
     failures = {name: _log_tail(logs / f'{name}.log') for name in processes
                 if codes[name] != 0 or name in silent}
     summary = {'versions': versions, 'executables': executables,
                'nodes_reporting': reporting, 'nodes_in_graph': in_graph, 'exit_codes': codes,
+               'exit_s': exit_s,
                'failures': failures, 'bag': str(bag)}
     try:
         summary['recorded'] = _bag_summary(bag)

@@ -208,14 +208,9 @@ def _start(package, exe, params, env, log_path):
     return subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
-def _stop_all(processes, exit_s):
+def _stop_all(processes):
     from evspec_driver.tools.demo import _stop
-    return _stop(processes, exit_s)
-
-
-def _log_tail(path):
-    from evspec_driver.tools.demo import _log_tail as driver_log_tail
-    return driver_log_tail(path, chars=3000)
+    return _stop(processes)
 
 
 def _wait(condition, timeout_s, progress=None, fraction=lambda: 0.0, text=lambda: ''):
@@ -530,8 +525,7 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         summary['error'] = str(error)
     finally:
         observer.close()
-        summary['exit_s'] = {}
-        codes = _stop_all(processes, summary['exit_s'])
+        codes, summary['exit_s'] = _stop_all(processes)
         summary['exit_codes'] = codes
     summary['output_bag'] = str(bag_out)
     try:
@@ -547,7 +541,8 @@ def run_phase(name, args, env, out, progress, calibration, live, scene=None):
         summary.setdefault('error', f'processes exited with {bad_exit} (logs in {log_dir})')
         # the logs' ends (a native crash's stacks from faulthandler) travel with the summary:
         # a CI machine's temporary folder is gone by the time anyone reads them
-        summary['failure_logs'] = {k: _log_tail(log_dir / f'{name}_{k}.log')
+        from evspec_driver.tools.demo import _log_tail
+        summary['failure_logs'] = {k: _log_tail(log_dir / f'{name}_{k}.log', chars=3000)
                                    for k in bad_exit}
     summary['ok'] = ok
     return summary
