@@ -101,6 +101,84 @@ def test_a_dark_flank_one_line_late_moves_under_the_near_rule_a_bright_one_does_
             assert fixed['loose near gate'] > fixed['near']
 
 
+def _flank_left_early(g, latency_us, excess_us, late_lines):
+    """Return a patch at ``latency_us`` whose 1 px flank fired ``excess_us`` after the offset.
+
+    The outermost pixel of a round surface (in a wider flank its own kind would fill a
+    quarter of the window and set the surface gate's quantile), decoded ``late_lines``
+    too high, where its excess at that line is small (the decode's rounding: what the
+    pixel's own latency leaves the gate).
+    """
+    line, depth, tmap, true, flank = _patch(g, 1.0, latency_us, 0, flank=slice(318, 319))
+    v, u = np.nonzero(flank)
+    tmap[v, u] = se._pass_time_numpy(g, true[v, u], (v, u)) + OFFSET_US + excess_us
+    line[v, u] = true[v, u] + late_lines
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    return line, depth, tmap, true, flank, (v, u)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_the_surface_gate_lets_a_dark_flank_move_that_its_own_latency_refuses(
+        estimator, backend):
+    """Own excess 1–3 µs at its line, 92 µs at the true one: only the surface opens it.
+
+    The dark surface's pixels fire 25 µs after the offset: 92 · cos_min ≤ 25, so the
+    flank (cos θ ≈ 0.27) moves back to its line with the surface gate and stays without
+    it. A bright surface (4 µs) keeps the flank either way: 92 · 0.15 > 4.
+    """
+    g = estimator.geometry
+    for latency_us, opens in ((30.0, True), (9.0, False)):
+        line, depth, tmap, true, flank, (v, u) = _flank_left_early(g, latency_us, 92.0, 5)
+        excess_now = tmap[v, u] - se._pass_time_numpy(g, line[v, u], (v, u)) - OFFSET_US
+        assert np.all((excess_now > 0) & (92.0 * se.COS_MIN > excess_now))
+        out = {}
+        for name, q in (('surface', se.SURFACE_QUANTILE), ('own', None)):
+            lc, dc = line.copy(), depth.copy()
+            se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend,
+                                 surface_quantile=q)
+            rest = (true >= 0) & ~flank
+            assert np.array_equal(lc[rest], true[rest])
+            out[name] = lc
+        np.testing.assert_array_equal(out['own'][flank], line[flank])
+        if opens:
+            assert np.all(np.abs(out['surface'][flank] - true[flank]) <= 1)
+            assert np.count_nonzero(out['surface'][flank] == true[flank]) > 0.5 * flank.sum()
+        else:
+            np.testing.assert_array_equal(out['surface'][flank], line[flank])
+
+
+@pytest.mark.parametrize('quantile', [0.0, 0.25, 0.5, 1.0])
+def test_the_surface_excess_is_the_same_on_both_backends(estimator, quantile):
+    """The window's same-surface latency quantile: numba = numpy, bit for bit.
+
+    Noisy lines and depths (holes, another surface 10 % deeper beside the patch,
+    windows clipped at the image edge), every pixel of the patch and the corners.
+    """
+    kernels = _numba_or_skip()
+    g = estimator.geometry
+    rng = np.random.default_rng(11)
+    line, depth, tmap, true, flank = _patch(g, 0.9, 28.0, 3, rows=slice(0, 60),
+                                            cols=slice(0, 80))
+    noisy = (true >= 0) & (rng.random(true.shape) < 0.2)
+    line[noisy] += rng.integers(-2, 5, np.count_nonzero(noisy)).astype(np.int32)
+    line[(true >= 0) & (rng.random(true.shape) < 0.05)] = -1
+    v, u = np.nonzero(line >= 0)
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    depth[:, 40:44] *= np.float32(1.1)
+    tmap[v, u] += rng.normal(0.0, 3.0, v.size).astype(np.float32)
+    vi, ui = np.nonzero(true >= 0)
+    zi = depth[vi, ui].astype(np.float64)
+    want = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, 3, se.REL_TOL,
+                                    OFFSET_US, quantile)
+    scratch = np.empty(49)
+    got = np.array([kernels._surface_excess(
+        line, depth, tmap, g.phase_even_us, g.phase_odd_us, g.line_start_us, OFFSET_US,
+        int(a), int(b), 3, float(z), se.REL_TOL, quantile, scratch)
+        for a, b, z in zip(vi, ui, zi)])
+    assert np.isfinite(want).sum() > 0.9 * want.size
+    np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize('radius, cols', [(3, slice(300, 340)), (5, slice(300, 340)),
                                           (3, slice(180, 460))])
 def test_envelope_numpy_and_numba_agree(estimator, radius, cols):
@@ -395,17 +473,22 @@ def test_envelope_region_marks_suspects_near_moves_and_pixels_next_to_one():
                 np.testing.assert_array_equal(out, want.astype(np.uint8))
 
 
+@pytest.mark.parametrize('surface_gate', [False, True])
 @pytest.mark.parametrize('scene, distance_m', [('plane', 0.6), ('branch', 1.0)])
-def test_float32_decode_gate_flags_are_conservative(calib, scene, distance_m):
-    """Every pixel the float32 decode flags 0 fails the envelope's exact float64 gate."""
+def test_float32_decode_gate_flags_are_conservative(calib, scene, distance_m, surface_gate):
+    """Every pixel the float32 decode flags 0 fails the envelope's exact float64 gate.
+
+    With the surface gate a neighbour's latency may open what the pixel's own refuses:
+    only a non-positive excess is flagged then.
+    """
     from evspec_depth.core import surface_envelope as se
-    from evspec_depth.core.pipeline import DepthEstimator
+    from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
     from evspec_driver.core.virtual_rig import VirtualRig
     _numba_or_skip()
     rig = VirtualRig(scene, 'portable', seed=1, scene_params={'distance_m': distance_m},
                      encode=False)
     frame = rig.frame()
-    est = DepthEstimator(calib)
+    est = DepthEstimator(calib, DepthConfig(envelope_surface_gate=surface_gate))
     tmap = est.time_map(frame.events, int(frame.triggers['t'][0])).time_us
     field_ = est.latency_field(tmap)
     line, _, _ = est._decode(tmap, field_, est.prior)
@@ -423,6 +506,8 @@ def test_float32_decode_gate_flags_are_conservative(calib, scene, distance_m):
     excess_now = t - (g.line_start_us[k] + np.where(odd, po, pe)) - offset
     excess_prev = t - (g.line_start_us[k - 1] + np.where(odd, pe, po)) - offset
     exact_pass = (excess_now > 0) & (excess_prev * se.COS_MIN <= excess_now)
+    if surface_gate:
+        exact_pass = excess_now > 0
     assert exact_pass.sum() > 100
     assert not np.any(exact_pass & (gate[v, u] == 0))
     # and the margin is tight: the flags skip most pixels the exact gate refuses

@@ -179,7 +179,9 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
 
     Both backends mark the same pixels (their decodes differ in float precision only),
     and the near rule moves integer lines of marked pixels only: the wall keeps the
-    lines the far rule alone gives it.
+    lines the far rule alone gives it. (With the surface gate off: through it a pixel
+    the near rule moved in the first pass can open the gate of an unmarked neighbour in
+    the second.)
     """
     from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
     events, origin = _branch_scan_at_1m(calib, seed=3)
@@ -199,8 +201,8 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
     for name, backend, near in (('numba', 'numba', True), ('numpy', 'numpy', True),
                                 ('numba far only', 'numba', False)):
         seen['no near'] = not near
-        DepthEstimator(calib, DepthConfig(backend=backend)).depth_from_events(
-            events, origin)
+        DepthEstimator(calib, DepthConfig(backend=backend, envelope_surface_gate=False)
+                       ).depth_from_events(events, origin)
         out[name] = (seen['mask'], seen['line'])
     mask, mask_numpy = out['numba'][0], out['numpy'][0]
     assert mask is not None and mask.sum() > 500
@@ -210,8 +212,8 @@ def test_the_layers_pixels_are_marked_on_both_backends_and_only_they_take_the_ne
     assert np.all(mask[changed] == 1)
     # the switch: no near mask reaches the envelope, the far rule's lines
     seen['no near'] = False
-    DepthEstimator(calib, DepthConfig(envelope_near=False)).depth_from_events(events,
-                                                                              origin)
+    DepthEstimator(calib, DepthConfig(envelope_near=False, envelope_surface_gate=False)
+                   ).depth_from_events(events, origin)
     assert seen['mask'] is None
     np.testing.assert_array_equal(seen['line'], out['numba far only'][1])
 

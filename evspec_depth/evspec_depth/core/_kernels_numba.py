@@ -1904,7 +1904,8 @@ def _window_depths(depth, line, v, u, radius, lo, hi, zb, zt, quick, out):
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
                    phase_odd, line_start, law_offset, cos_min, near_threshold, near_cos_min,
-                   near_mask, monotone, gate, moves, suspects, clear_suspects):
+                   near_mask, surface_quantile, monotone, gate, moves, suspects,
+                   clear_suspects):
     """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
 
     ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
@@ -1918,6 +1919,11 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     allows its new line at ``near_cos_min`` — or more than ``threshold`` above it at
     ``cos_min``. Every other pixel is tested as without the near rule; the dense-row
     screen tests the smaller threshold in rows with a near-mask pixel.
+
+    ``surface_quantile`` ≥ 0: the surface gate (``core.surface_envelope``) — a move the
+    pixel's own latency refuses passes where the law allows it from the
+    ``surface_quantile``-th of its same-surface window neighbours' latencies
+    (:func:`_surface_excess`); negative: off.
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1936,16 +1942,44 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     return envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                                min_count, lines, ray_a, ray_b, line_centre, line_focal,
                                alpha, beta, phase_even, phase_odd, line_start, law_offset,
-                               cos_min, near_threshold, near_cos_min, near_mask, monotone,
-                               gate, moves, suspects, clear_suspects, 0, line.shape[0], 0)
+                               cos_min, near_threshold, near_cos_min, near_mask,
+                               surface_quantile, monotone, gate, moves, suspects,
+                               clear_suspects, 0, line.shape[0], 0)
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _surface_excess(line, depth, tmap, phase_even, phase_odd, line_start, law_offset, v, u,
+                    radius, zi, rel_tol, quantile, scratch):
+    """Return the surface gate's facing latency excess [µs] of pixel ``(v, u)`` (−inf: none).
+
+    The ``quantile``-th (rank ``floor(q · (n − 1))``) of ``t_j − pass(ℓ_j) − a`` over the
+    ``radius`` window's other pixels with a line and a depth on the same surface as
+    ``zi`` (:func:`_same_surface`); ``scratch`` (≥ window,) float64. As
+    ``surface_envelope._surface_excess_numpy``.
+    """
+    height, width = line.shape
+    n = 0
+    for y in range(max(v - radius, 0), min(v + radius + 1, height)):
+        for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+            kj = line[y, x]
+            if (y == v and x == u) or kj < 0:
+                continue
+            if not _same_surface(zi, np.float64(depth[y, x]), rel_tol):
+                continue
+            pj = phase_odd[y, x] if kj % 2 else phase_even[y, x]
+            scratch[n] = np.float64(tmap[y, x]) - (line_start[kj] + pj) - law_offset
+            n += 1
+    if n == 0:
+        return -np.inf
+    return _kth_smallest(scratch, n, int(math.floor(quantile * (n - 1))))
 
 
 @_jit
 def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                         min_count, lines, ray_a, ray_b, line_centre, line_focal, alpha,
                         beta, phase_even, phase_odd, line_start, law_offset, cos_min,
-                        near_threshold, near_cos_min, near_mask, monotone, gate, moves,
-                        suspects, clear_suspects, row_from, row_to, first_move):
+                        near_threshold, near_cos_min, near_mask, surface_quantile, monotone,
+                        gate, moves, suspects, clear_suspects, row_from, row_to, first_move):
     """:func:`envelope_lines` over rows ``[row_from, row_to)``, its moves from ``first_move``.
 
     A row's tests read only rows within ``radius`` of it (and its own gate and times), so
@@ -1962,6 +1996,8 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
     size = 2 * radius + 1
     buf = np.empty(size * size)
     buf32 = np.empty(size * size, np.float32)
+    surface = surface_quantile >= 0.0
+    surface_buf = np.empty(size * size)
     changed = first_move
     gated = gate.size > 0
     track = suspects.size > 0
@@ -2015,13 +2051,14 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             if k < 1:
                 continue
             # exact early exit: if even a one-line move fails the latency-law gate, any
-            # larger one does (passes are monotone in the line)
+            # larger one does (passes are monotone in the line); with the surface gate
+            # only a non-positive excess settles it here
             t = np.float64(tmap[v, u])
             pk = phase_odd[v, u] if k % 2 else phase_even[v, u]
             p1 = phase_even[v, u] if k % 2 else phase_odd[v, u]
             excess_now = t - (line_start[k] + pk) - law_offset
             excess_down = t - (line_start[k - 1] + p1) - law_offset
-            if not (excess_now > 0) or excess_down * cos_min > excess_now:
+            if not (excess_now > 0) or (not surface and excess_down * cos_min > excess_now):
                 continue
             # the near rule (a larger move needs a larger excess: passes are monotone)
             near = use_near and near_mask[v, u] != 0 and \
@@ -2149,8 +2186,11 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                 new = int(min(max(math.floor(ref + 0.5), 0), lines - 1))
             pn = phase_odd[v, u] if new % 2 else phase_even[v, u]
             excess_new = t - (line_start[new] + pn) - law_offset
-            if not (excess_now > 0 and excess_new * cos_min <= excess_now):
-                continue
+            if not excess_new * cos_min <= excess_now:
+                if not surface or not excess_new * cos_min <= _surface_excess(
+                        line, depth, tmap, phase_even, phase_odd, line_start, law_offset,
+                        v, u, radius, zi, rel_tol, surface_quantile, surface_buf):
+                    continue
             if near and excess_new * near_cos_min > excess_now:
                 # the law allows the move for the far rule only: is the pixel that far
                 # above its reference? (the stored depths hold every candidate line

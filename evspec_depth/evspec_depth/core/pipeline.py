@@ -60,7 +60,9 @@ class DepthConfig:
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
     surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``,
     with ``envelope_near`` also the layer's dark pixels only 1.0–1.2 lines too late (its
-    near rule); ``reflectance_max`` and
+    near rule) and with ``envelope_surface_gate`` a latency-law gate that also takes the
+    facing latency its same-surface neighbours show (:data:`.surface_envelope.
+    SURFACE_QUANTILE`); ``reflectance_max`` and
     ``latency_tolerance_us``: the latency floor rule; ``pixel_floor`` (+
     ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
     split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
@@ -83,6 +85,7 @@ class DepthConfig:
     envelope: bool = True
     envelope_radius_px: int = 3
     envelope_near: bool = True
+    envelope_surface_gate: bool = True
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     pixel_floor: bool = True
@@ -657,7 +660,8 @@ class DepthEstimator:
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
                                          monotone=self._monotone, gate=gate,
-                                         first_pass=first, near_mask=layer_pixels)
+                                         first_pass=first, near_mask=layer_pixels,
+                                         surface_quantile=self._surface_quantile())
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -757,7 +761,8 @@ class DepthEstimator:
             int(g.lines), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
             g.ray_b, g.ray_norm2, g.ray_dot_centre, g.centre_norm2, b['row_latency'],
             line_int, b['resid'], b['depth0'], g.line_start_us, float(prior.offset_us),
-            float(se.COS_MIN), b['gate'] if self._gate_wanted() else _NO_GATE, law,
+            se.gate_cos_min(self._surface_quantile()),
+            b['gate'] if self._gate_wanted() else _NO_GATE, law,
             b['floor_flags'] if screen else _NO_GATE, b['floor_rows'] if screen else _NO_ROWS,
             rows[0], rows[1], int(field_.block), b['row_fields'],
             _NO_MASK if row_mask is None else row_mask)
@@ -942,6 +947,10 @@ class DepthEstimator:
     """Let the decode flag the pixels the envelope can skip (False: the envelope tests all;
     the same result, tests compare both)."""
 
+    def _surface_quantile(self):
+        """Return the envelope's surface-gate quantile, or None with the gate off."""
+        return se.SURFACE_QUANTILE if self.config.envelope_surface_gate else None
+
     def _gate_wanted(self):
         return bool(self.config.envelope and self.use_envelope_gate)
 
@@ -1036,7 +1045,8 @@ class DepthEstimator:
                 early.envelope_moves,
                 early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE,
                 row_from=early.envelope_rows, row_to=envelope_to,
-                first_move=early.envelope_count, radius=c.envelope_radius_px)
+                first_move=early.envelope_count, radius=c.envelope_radius_px,
+                surface_quantile=self._surface_quantile())
             early.envelope_rows = envelope_to
         lag = c.refine_half_window if c.refine else 0
         step_to = rows if lag else rows - 1

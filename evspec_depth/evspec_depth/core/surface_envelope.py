@@ -24,6 +24,16 @@ line, ``L_new = t − pass(new)``, must satisfy ``(L_new − a) · cos_min ≤ L
 wire (``L_now − a`` ≈ 4 µs) can then move at most one line, a dark twig (≈ 25 µs) five or
 six — a wire crossing another wire at a similar depth is not pulled onto it.
 
+Surface gate: ``L_now`` carries the decode's rounding (the nearest pass leaves up to half a
+line period, 9 µs, either way) and every earlier move, so on a dark surface whose facing
+excess ``L − a`` is ≈ 14 µs a flank pixel left at an excess of 1–5 µs could never move,
+though its true line lies four or five lines below (grazing bark at cos θ 0.2–0.4).
+With ``surface_quantile`` the gate's facing latency is the larger of ``L_now`` and the
+``surface_quantile``-th of its same-surface window neighbours' latencies at their own
+lines — what the surface says its facing pixels fire at; a bright wire's neighbours on
+the wire say ≈ 4 µs, so it is not pulled onto a crossing wire (section "Surface gate" of
+doc/measurements.md). It can only let more moves pass than ``L_now`` alone.
+
 Near rule: a thin object's pixel (one the layer split decoded again, ``near_mask``) only
 ``near_threshold`` (1.0) to ``threshold`` (1.2) lines above its reference moves too, under
 a stricter gate, ``near_cos_min`` (0.3) for ``cos_min``: the flanks of dark bark one line
@@ -63,6 +73,13 @@ let the globe's back wires and the canopy's farther leaves pull pixels onto thei
 MIN_COUNT = 5
 ITERATIONS = 2
 COS_MIN = 0.15
+SURFACE_QUANTILE = 0.25
+"""The surface gate (module doc): the gate's facing latency is at least this quantile
+(rank ``floor(q · (n − 1))``) of the same-surface window neighbours' latencies at their
+lines (negative: the pixel's own only). Session 23, branch at 1 m, seeds 0–2, 300 lx:
+0.443 → 0.339 cm with the 25th percentile; the 10th gave 0.391 (a neighbour a line late
+reads as a bright one), the 50th and 75th as good on the branch but the wire lamp
+0.298 → 0.303 / 0.324 (doc/measurements.md, "Surface gate")."""
 _NO_GATE = np.zeros((0, 0), np.uint8)
 
 
@@ -90,9 +107,40 @@ def _pass_time_numpy(g, line, sel):
     return g.line_start_us[k] + phase.astype(np.float64)
 
 
+def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, radius, rel_tol, law_offset,
+                          quantile):
+    """Return the surface gate's neighbour latency excess of pixels ``(vi, ui)`` (−inf: none).
+
+    The ``quantile``-th (rank ``floor(q · (n − 1))``) of ``t_j − pass(ℓ_j) − a`` over the
+    window's other pixels with a line and a depth on the same surface as ``zi``.
+    """
+    height, width = line.shape
+    values = np.full((vi.size, (2 * radius + 1) ** 2 - 1), np.nan)
+    n = 0
+    for dv in range(-radius, radius + 1):
+        for du in range(-radius, radius + 1):
+            if dv == 0 and du == 0:
+                continue
+            y, x = vi + dv, ui + du
+            inside = (y >= 0) & (y < height) & (x >= 0) & (x < width)
+            y, x = y[inside], x[inside]
+            k = line[y, x].astype(np.int64)
+            zj = depth[y, x].astype(np.float64)
+            ok = (k >= 0) & _same_surface(zi[inside], zj, rel_tol)
+            k = np.where(ok, k, 0)
+            excess = tmap[y, x].astype(np.float64) - _pass_time_numpy(g, k, (y, x)) - law_offset
+            values[np.nonzero(inside)[0], n] = np.where(ok, excess, np.nan)
+            n += 1
+    values.sort(axis=1)                     # NaN last
+    count = np.count_nonzero(~np.isnan(values), axis=1)
+    rank = np.floor(quantile * np.maximum(count - 1, 0)).astype(np.int64)
+    picked = values[np.arange(vi.size), np.minimum(rank, values.shape[1] - 1)]
+    return np.where(count > 0, picked, -np.inf)
+
+
 def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_tol,
                          min_count, law_offset, cos_min, near_threshold, near_cos_min,
-                         near_mask):
+                         near_mask, surface_quantile=-1.0):
     height, width = line.shape
     valid = (line >= 0) & np.isfinite(depth) & (depth > 0)
     z = np.where(valid, depth, np.nan).astype(np.float64)
@@ -140,12 +188,16 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     k = np.floor(quantile * np.maximum(count - 1, 0)).astype(np.int64)
     ref = cands[np.arange(vi.size), k]
     fix = (count >= min_count) & (li - ref > threshold)
-    vi, ui, li, ref, near = vi[fix], ui[fix], li[fix], ref[fix], near[fix]
+    vi, ui, zi, li, ref, near = vi[fix], ui[fix], zi[fix], li[fix], ref[fix], near[fix]
     new = np.clip(np.floor(ref + 0.5), 0, g.lines - 1).astype(np.int64)
     t = tmap[vi, ui].astype(np.float64)
     excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
     excess_new = t - _pass_time_numpy(g, new, (vi, ui)) - law_offset
-    allowed = (excess_now > 0) & (excess_new * cos_min <= excess_now) & (
+    facing = excess_now
+    if surface_quantile >= 0:
+        facing = np.maximum(excess_now, _surface_excess_numpy(
+            line, depth, tmap, g, vi, ui, zi, radius, rel_tol, law_offset, surface_quantile))
+    allowed = (excess_now > 0) & (excess_new * cos_min <= facing) & (
         ~near | (li - ref > far) | (excess_new * near_cos_min <= excess_now))
     out[vi[allowed], ui[allowed]] = new[allowed].astype(line.dtype)
     return out, int(np.count_nonzero(allowed))
@@ -171,6 +223,21 @@ def line_depth_monotonicity(geometry):
         elif np.all(sign > 0):
             out = 1
     return out
+
+
+def _surface_q(surface_quantile):
+    """Return the kernels' surface-gate quantile: a float, negative for off (None)."""
+    return -1.0 if surface_quantile is None else float(surface_quantile)
+
+
+def gate_cos_min(surface_quantile, cos_min=COS_MIN):
+    """``cos_min`` for the decode's gate flags (``decode_lines_split``'s ``out_gate``).
+
+    The flags mark the pixels whose own latency surely refuses a one-line move; with the
+    surface gate a neighbour's latency may still allow it, so only a non-positive excess
+    (which no gate passes) is flagged: ``cos_min`` 0.
+    """
+    return 0.0 if _surface_q(surface_quantile) >= 0 else float(cos_min)
 
 
 def warm_up_kernels(geometry):
@@ -199,7 +266,7 @@ def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gat
                        radius=RADIUS_PX, quantile=QUANTILE, threshold=THRESHOLD_LINES,
                        rel_tol=REL_TOL, min_count=MIN_COUNT, cos_min=COS_MIN,
                        near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
-                       near_mask=None):
+                       near_mask=None, surface_quantile=SURFACE_QUANTILE):
     """One envelope pass over rows ``[row_from, row_to)`` with the numba kernel, moves not applied.
 
     The arguments of :func:`envelope_redecode` (``gate``, ``suspects``: (H, W) uint8 or
@@ -214,8 +281,8 @@ def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gat
         int(min_count), int(g.lines), g.ray_a, g.ray_b, g.line_centre, g.line_focal,
         g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us, g.line_start_us,
         float(law_offset_us), float(cos_min), float(near_threshold), float(near_cos_min),
-        near_mask if near_mask is not None else _NO_GATE, int(monotone), gate, moves,
-        suspects, bool(later_pass), int(row_from),
+        near_mask if near_mask is not None else _NO_GATE, _surface_q(surface_quantile),
+        int(monotone), gate, moves, suspects, bool(later_pass), int(row_from),
         line.shape[0] if row_to is None else int(row_to), int(first_move)))
 
 
@@ -224,7 +291,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
                       backend=None, monotone=None, gate=None, first_pass=None,
                       near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
-                      near_mask=None):
+                      near_mask=None, surface_quantile=SURFACE_QUANTILE):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
@@ -234,6 +301,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     ``near_mask`` ((H, W) uint8 or None = no pixel): the pixels the near rule may take
     (:data:`NEAR_COS_MIN`; the layer's re-decoded pixels), with ``near_threshold`` and
     ``near_cos_min`` (a ``near_threshold`` ≥ ``threshold`` leaves the far rule alone).
+    ``surface_quantile``: the surface gate (:data:`SURFACE_QUANTILE`; None or negative:
+    the pixel's own latency only — then the decode's gate flags may use ``cos_min``).
     ``monotone`` (numba path): the :func:`line_depth_monotonicity` shortcut (None = from
     the geometry, 0 = always the exact test); ``gate`` (numba path, (H, W) uint8 or
     None): the decode's latency-law gate flags (0 = cannot move; moved pixels are set to
@@ -269,7 +338,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 first_move=first_moves if iteration == 0 else 0, radius=radius,
                 quantile=quantile, threshold=threshold, rel_tol=rel_tol,
                 min_count=min_count, cos_min=cos_min, near_threshold=near_threshold,
-                near_cos_min=near_cos_min, near_mask=near_mask)
+                near_cos_min=near_cos_min, near_mask=near_mask,
+                surface_quantile=surface_quantile)
             if not changed:
                 break
             numba_kernels().envelope_apply(moves, changed, line, depth, decode_gate,
@@ -281,7 +351,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                                                 float(rel_tol), int(min_count),
                                                 float(law_offset_us), float(cos_min),
                                                 float(near_threshold), float(near_cos_min),
-                                                near_mask)
+                                                near_mask, _surface_q(surface_quantile))
             if not changed:
                 break
             v, u = np.nonzero(new != line)
