@@ -54,7 +54,8 @@ except ImportError:  # pragma: no cover - depends on the installation
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'layer_surfaces', 'layer_extend', 'envelope',
-                   'envelope_radius_px', 'envelope_near', 'latency_block_px',
+                   'envelope_radius_px', 'envelope_near', 'envelope_surface_gate',
+                   'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
 """The DepthConfig fields that are depth_node parameters settable while it runs."""
@@ -231,6 +232,10 @@ class DepthNode(Node):
             'envelope_near': declare_bool(self, 'envelope_near', d.envelope_near,
                                           'the envelope also moves thin objects\' dark '
                                           'pixels only 1.0-1.2 lines too late'),
+            'envelope_surface_gate': declare_bool(
+                self, 'envelope_surface_gate', d.envelope_surface_gate,
+                'the envelope\'s latency-law gate also takes the facing latency the '
+                'pixel\'s same-surface neighbours show (dark edge pixels move back)'),
             'latency_block_px': declare_int(self, 'latency_block_px', d.latency_block_px, 4,
                                             128, 'block size of the latency field [px]'),
             'reflectance_max': declare_float(self, 'reflectance_max', d.reflectance_max,

@@ -69,6 +69,9 @@ def test_tool_flags_switch_the_envelope_and_the_layer_split_off():
     add_depth_options(parser)
     default = depth_config(parser.parse_args([]))
     assert default.envelope and default.layer_split and default.envelope_near
+    assert default.envelope_surface_gate
+    gate_off = depth_config(parser.parse_args(['--no-envelope-surface-gate']))
+    assert gate_off.envelope and gate_off.envelope_near and not gate_off.envelope_surface_gate
     off = depth_config(parser.parse_args(['--no-envelope', '--no-layer-split']))
     assert not off.envelope and not off.layer_split and off.refine
     near_off = depth_config(parser.parse_args(['--no-envelope-near', '--no-layer-extend']))

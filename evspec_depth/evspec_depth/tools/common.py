@@ -50,6 +50,10 @@ def add_depth_options(parser):
     parser.add_argument('--no-envelope-near', action='store_true',
                         help='no near rule in the envelope (thin objects\' dark pixels only '
                              '1.0-1.2 lines too late stay)')
+    parser.add_argument('--no-envelope-surface-gate', action='store_true',
+                        help='the envelope\'s latency-law gate from the pixel\'s own '
+                             'latency only (dark edge pixels the decode left at a small '
+                             'excess stay lines too late)')
     parser.add_argument('--no-layer-split', action='store_true',
                         help='one latency per block (faster; thin objects in front of a '
                              'wall get the wall\'s latency)')
@@ -84,6 +88,7 @@ def depth_config(args, **overrides):
                   envelope_radius_px=getattr(args, 'envelope_radius_px',
                                              DepthConfig.envelope_radius_px),
                   envelope_near=not getattr(args, 'no_envelope_near', False),
+                  envelope_surface_gate=not getattr(args, 'no_envelope_surface_gate', False),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   layer_surfaces=not getattr(args, 'no_layer_surfaces', False),
                   layer_extend=not getattr(args, 'no_layer_extend', False),
