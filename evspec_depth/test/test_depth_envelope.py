@@ -147,12 +147,47 @@ def test_the_surface_gate_lets_a_dark_flank_move_that_its_own_latency_refuses(
             np.testing.assert_array_equal(out['surface'][flank], line[flank])
 
 
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_both_late_edges_of_a_thin_twig_move_by_the_pixels_they_join(estimator, backend):
+    """A twig 3 px wide whose two edge columns fired 92 µs after the offset, 5 lines high.
+
+    The late edges are two thirds of each edge pixel's window on the twig, so the whole
+    window's 25th percentile is a late edge's excess and refuses the move; the pixels the
+    move joins (the centre column, at or below the new line) show the twig's 25 µs.
+    Without ``SURFACE_JOIN_MIN`` met (a join minimum above the window) nothing moves.
+    """
+    g = estimator.geometry
+    line, depth, tmap, true, _ = _patch(g, 1.0, 30.0, 0, cols=slice(318, 321))
+    edges = np.zeros(true.shape, bool)
+    edges[200:260, 318] = edges[200:260, 320] = True
+    v, u = np.nonzero(edges)
+    tmap[v, u] = se._pass_time_numpy(g, true[v, u], (v, u)) + OFFSET_US + 92.0
+    line[v, u] = true[v, u] + 5
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    out = {}
+    for join_min in (se.SURFACE_JOIN_MIN, 49):
+        lc, dc = line.copy(), depth.copy()
+        old = se.SURFACE_JOIN_MIN
+        se.SURFACE_JOIN_MIN = join_min
+        try:
+            se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend)
+        finally:
+            se.SURFACE_JOIN_MIN = old
+        centre = (true >= 0) & ~edges
+        assert np.array_equal(lc[centre], true[centre])
+        out[join_min] = lc
+    assert np.all(np.abs(out[se.SURFACE_JOIN_MIN][edges] - true[edges]) <= 1)
+    np.testing.assert_array_equal(out[49][edges], line[edges])
+
+
 @pytest.mark.parametrize('quantile', [0.0, 0.25, 0.5, 1.0])
 def test_the_surface_excess_is_the_same_on_both_backends(estimator, quantile):
     """The window's same-surface latency quantile: numba = numpy, bit for bit.
 
     Noisy lines and depths (holes, another surface 10 % deeper beside the patch,
-    windows clipped at the image edge), every pixel of the patch and the corners.
+    windows clipped at the image edge), every pixel of the patch and the corners, each
+    with a new line 0–5 below its own: edge pixels with enough neighbours at or below it
+    take those alone (both kinds occur), the others the whole window.
     """
     kernels = _numba_or_skip()
     g = estimator.geometry
@@ -168,15 +203,23 @@ def test_the_surface_excess_is_the_same_on_both_backends(estimator, quantile):
     tmap[v, u] += rng.normal(0.0, 3.0, v.size).astype(np.float32)
     vi, ui = np.nonzero(true >= 0)
     zi = depth[vi, ui].astype(np.float64)
-    want = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, 3, se.REL_TOL,
+    new = np.maximum(line[vi, ui], true[vi, ui]) - rng.integers(0, 6, vi.size)
+    want = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, 3, se.REL_TOL,
                                     OFFSET_US, quantile)
-    scratch = np.empty(49)
+    every, joined = np.empty(49), np.empty(49)
     got = np.array([kernels._surface_excess(
         line, depth, tmap, g.phase_even_us, g.phase_odd_us, g.line_start_us, OFFSET_US,
-        int(a), int(b), 3, float(z), se.REL_TOL, quantile, scratch)
-        for a, b, z in zip(vi, ui, zi)])
+        int(a), int(b), int(k), 3, float(z), se.REL_TOL, quantile, se.SURFACE_JOIN_MIN,
+        float(g.ray_a[a, b]), float(g.ray_b[a, b]), g.line_centre, g.line_focal,
+        g.coef_alpha, g.coef_beta, every, joined)
+        for a, b, k, z in zip(vi, ui, new, zi)])
     assert np.isfinite(want).sum() > 0.9 * want.size
     np.testing.assert_array_equal(got, want)
+    # both rules occur: some pixels differ from the whole window's quantile
+    whole = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi,
+                                     np.full(vi.size, 10 ** 6), 3, se.REL_TOL, OFFSET_US,
+                                     quantile)
+    assert 0 < np.count_nonzero(whole != want) < want.size
 
 
 @pytest.mark.parametrize('radius, cols', [(3, slice(300, 340)), (5, slice(300, 340)),

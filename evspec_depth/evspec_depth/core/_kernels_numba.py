@@ -1904,8 +1904,8 @@ def _window_depths(depth, line, v, u, radius, lo, hi, zb, zt, quick, out):
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
                    phase_odd, line_start, law_offset, cos_min, near_threshold, near_cos_min,
-                   near_mask, surface_quantile, monotone, gate, moves, suspects,
-                   clear_suspects):
+                   near_mask, surface_quantile, surface_join_min, monotone, gate, moves,
+                   suspects, clear_suspects):
     """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
 
     ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
@@ -1922,8 +1922,8 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
 
     ``surface_quantile`` ≥ 0: the surface gate (``core.surface_envelope``) — a move the
     pixel's own latency refuses passes where the law allows it from the
-    ``surface_quantile``-th of its same-surface window neighbours' latencies
-    (:func:`_surface_excess`); negative: off.
+    ``surface_quantile``-th of its same-surface window neighbours' latencies (on an edge,
+    of the ``surface_join_min`` or more it joins; :func:`_surface_excess`); negative: off.
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1943,43 +1943,61 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                                min_count, lines, ray_a, ray_b, line_centre, line_focal,
                                alpha, beta, phase_even, phase_odd, line_start, law_offset,
                                cos_min, near_threshold, near_cos_min, near_mask,
-                               surface_quantile, monotone, gate, moves, suspects,
-                               clear_suspects, 0, line.shape[0], 0)
+                               surface_quantile, surface_join_min, monotone, gate, moves,
+                               suspects, clear_suspects, 0, line.shape[0], 0)
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _surface_excess(line, depth, tmap, phase_even, phase_odd, line_start, law_offset, v, u,
-                    radius, zi, rel_tol, quantile, scratch):
+                    new, radius, zi, rel_tol, quantile, join_min, a, b, line_centre,
+                    line_focal, alpha, beta, every, joined):
     """Return the surface gate's facing latency excess [µs] of pixel ``(v, u)`` (−inf: none).
 
     The ``quantile``-th (rank ``floor(q · (n − 1))``) of ``t_j − pass(ℓ_j) − a`` over the
     ``radius`` window's other pixels with a line and a depth on the same surface as
-    ``zi`` (:func:`_same_surface`); ``scratch`` (≥ window,) float64. As
+    ``zi`` (:func:`_same_surface`); for an edge pixel (an 8-neighbour inside the image
+    without a line on that surface) with at least ``join_min`` of them at or below its
+    new line ``new`` (the rounded line it would see at their depth), over those only.
+    ``every``, ``joined`` (≥ window,) float64 scratch. As
     ``surface_envelope._surface_excess_numpy``.
     """
     height, width = line.shape
     n = 0
+    m = 0
+    edge = False
     for y in range(max(v - radius, 0), min(v + radius + 1, height)):
         for x in range(max(u - radius, 0), min(u + radius + 1, width)):
-            kj = line[y, x]
-            if (y == v and x == u) or kj < 0:
+            if y == v and x == u:
                 continue
-            if not _same_surface(zi, np.float64(depth[y, x]), rel_tol):
+            kj = line[y, x]
+            zj = np.float64(depth[y, x])
+            ok = kj >= 0 and _same_surface(zi, zj, rel_tol)
+            if not ok:
+                if abs(y - v) <= 1 and abs(x - u) <= 1:
+                    edge = True
                 continue
             pj = phase_odd[y, x] if kj % 2 else phase_even[y, x]
-            scratch[n] = np.float64(tmap[y, x]) - (line_start[kj] + pj) - law_offset
+            e = np.float64(tmap[y, x]) - (line_start[kj] + pj) - law_offset
+            every[n] = e
             n += 1
+            if np.floor(_line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
+                        + 0.5) <= new:
+                joined[m] = e
+                m += 1
+    if edge and m >= join_min:
+        return _kth_smallest(joined, m, int(math.floor(quantile * (m - 1))))
     if n == 0:
         return -np.inf
-    return _kth_smallest(scratch, n, int(math.floor(quantile * (n - 1))))
+    return _kth_smallest(every, n, int(math.floor(quantile * (n - 1))))
 
 
 @_jit
 def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                         min_count, lines, ray_a, ray_b, line_centre, line_focal, alpha,
                         beta, phase_even, phase_odd, line_start, law_offset, cos_min,
-                        near_threshold, near_cos_min, near_mask, surface_quantile, monotone,
-                        gate, moves, suspects, clear_suspects, row_from, row_to, first_move):
+                        near_threshold, near_cos_min, near_mask, surface_quantile,
+                        surface_join_min, monotone, gate, moves, suspects, clear_suspects,
+                        row_from, row_to, first_move):
     """:func:`envelope_lines` over rows ``[row_from, row_to)``, its moves from ``first_move``.
 
     A row's tests read only rows within ``radius`` of it (and its own gate and times), so
@@ -1998,6 +2016,7 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
     buf32 = np.empty(size * size, np.float32)
     surface = surface_quantile >= 0.0
     surface_buf = np.empty(size * size)
+    surface_joined = np.empty(size * size)
     changed = first_move
     gated = gate.size > 0
     track = suspects.size > 0
@@ -2189,7 +2208,9 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             if not excess_new * cos_min <= excess_now:
                 if not surface or not excess_new * cos_min <= _surface_excess(
                         line, depth, tmap, phase_even, phase_odd, line_start, law_offset,
-                        v, u, radius, zi, rel_tol, surface_quantile, surface_buf):
+                        v, u, new, radius, zi, rel_tol, surface_quantile, surface_join_min,
+                        a, b, line_centre, line_focal, alpha, beta, surface_buf,
+                        surface_joined):
                     continue
             if near and excess_new * near_cos_min > excess_now:
                 # the law allows the move for the far rule only: is the pixel that far

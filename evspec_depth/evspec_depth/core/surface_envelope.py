@@ -31,8 +31,11 @@ though its true line lies four or five lines below (grazing bark at cos θ 0.2�
 With ``surface_quantile`` the gate's facing latency is the larger of ``L_now`` and the
 ``surface_quantile``-th of its same-surface window neighbours' latencies at their own
 lines — what the surface says its facing pixels fire at; a bright wire's neighbours on
-the wire say ≈ 4 µs, so it is not pulled onto a crossing wire (section "Surface gate" of
-doc/measurements.md). It can only let more moves pass than ``L_now`` alone.
+the wire say ≈ 4 µs, so it is not pulled onto a crossing wire. On a surface's edge (an
+8-neighbour off it) the quantile is taken over the neighbours the move joins (at or
+below the new line) when there are at least :data:`SURFACE_JOIN_MIN`: both edges of a
+twig 3 px wide fire late, and they would be two thirds of its window (section "Surface
+gate" of doc/measurements.md). It can only let more moves pass than ``L_now`` alone.
 
 Near rule: a thin object's pixel (one the layer split decoded again, ``near_mask``) only
 ``near_threshold`` (1.0) to ``threshold`` (1.2) lines above its reference moves too, under
@@ -80,6 +83,11 @@ lines (negative: the pixel's own only). Session 23, branch at 1 m, seeds 0–2, 
 0.443 → 0.339 cm with the 25th percentile; the 10th gave 0.391 (a neighbour a line late
 reads as a bright one), the 50th and 75th as good on the branch but the wire lamp
 0.298 → 0.303 / 0.324 (doc/measurements.md, "Surface gate")."""
+SURFACE_JOIN_MIN = 3
+"""Neighbours at or below an edge pixel's new line that the surface gate takes alone.
+Session 23, five seeds, 1 m: branch 0.380 → 0.334 cm (bright 0.332 → 0.328), the wires
+within ±0.001; the same for every pixel, not only edges, moved the wire lamp's wooden
+stand (decoded a line high) a line too low: bright 0.294 → 0.302."""
 _NO_GATE = np.zeros((0, 0), np.uint8)
 
 
@@ -107,15 +115,21 @@ def _pass_time_numpy(g, line, sel):
     return g.line_start_us[k] + phase.astype(np.float64)
 
 
-def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, radius, rel_tol, law_offset,
-                          quantile):
-    """Return the surface gate's neighbour latency excess of pixels ``(vi, ui)`` (−inf: none).
+def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, radius, rel_tol,
+                          law_offset, quantile):
+    """Return the surface gate's facing latency excess of pixels ``(vi, ui)`` (−inf: none).
 
     The ``quantile``-th (rank ``floor(q · (n − 1))``) of ``t_j − pass(ℓ_j) − a`` over the
-    window's other pixels with a line and a depth on the same surface as ``zi``.
+    window's other pixels with a line and a depth on the same surface as ``zi``; for an
+    edge pixel (an 8-neighbour inside the image without a line on that surface) with at
+    least :data:`SURFACE_JOIN_MIN` of them at or below its new line ``new`` (the line it
+    would see at their depth, rounded), over those only (module doc).
     """
     height, width = line.shape
-    values = np.full((vi.size, (2 * radius + 1) ** 2 - 1), np.nan)
+    cells = (2 * radius + 1) ** 2 - 1
+    every = np.full((vi.size, cells), np.nan)
+    joined = np.full((vi.size, cells), np.nan)
+    edge = np.zeros(vi.size, bool)
     n = 0
     for dv in range(-radius, radius + 1):
         for du in range(-radius, radius + 1):
@@ -123,18 +137,27 @@ def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, radius, rel_tol, law
                 continue
             y, x = vi + dv, ui + du
             inside = (y >= 0) & (y < height) & (x >= 0) & (x < width)
+            rows = np.nonzero(inside)[0]
             y, x = y[inside], x[inside]
             k = line[y, x].astype(np.int64)
             zj = depth[y, x].astype(np.float64)
             ok = (k >= 0) & _same_surface(zi[inside], zj, rel_tol)
-            k = np.where(ok, k, 0)
-            excess = tmap[y, x].astype(np.float64) - _pass_time_numpy(g, k, (y, x)) - law_offset
-            values[np.nonzero(inside)[0], n] = np.where(ok, excess, np.nan)
+            if abs(dv) <= 1 and abs(du) <= 1:
+                edge[rows] |= ~ok
+            excess = tmap[y, x].astype(np.float64) - _pass_time_numpy(
+                g, np.where(ok, k, 0), (y, x)) - law_offset
+            every[rows, n] = np.where(ok, excess, np.nan)
+            with np.errstate(invalid='ignore'):
+                below = np.floor(line_at_depth(g, zj, (vi[inside], ui[inside])) + 0.5) \
+                    <= new[inside]
+            joined[rows, n] = np.where(ok & below, excess, np.nan)
             n += 1
+    use_joined = edge & (np.count_nonzero(~np.isnan(joined), axis=1) >= SURFACE_JOIN_MIN)
+    values = np.where(use_joined[:, None], joined, every)
     values.sort(axis=1)                     # NaN last
     count = np.count_nonzero(~np.isnan(values), axis=1)
     rank = np.floor(quantile * np.maximum(count - 1, 0)).astype(np.int64)
-    picked = values[np.arange(vi.size), np.minimum(rank, values.shape[1] - 1)]
+    picked = values[np.arange(vi.size), np.minimum(rank, cells - 1)]
     return np.where(count > 0, picked, -np.inf)
 
 
@@ -196,7 +219,8 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     facing = excess_now
     if surface_quantile >= 0:
         facing = np.maximum(excess_now, _surface_excess_numpy(
-            line, depth, tmap, g, vi, ui, zi, radius, rel_tol, law_offset, surface_quantile))
+            line, depth, tmap, g, vi, ui, zi, new, radius, rel_tol, law_offset,
+            surface_quantile))
     allowed = (excess_now > 0) & (excess_new * cos_min <= facing) & (
         ~near | (li - ref > far) | (excess_new * near_cos_min <= excess_now))
     out[vi[allowed], ui[allowed]] = new[allowed].astype(line.dtype)
@@ -282,7 +306,8 @@ def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gat
         g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us, g.line_start_us,
         float(law_offset_us), float(cos_min), float(near_threshold), float(near_cos_min),
         near_mask if near_mask is not None else _NO_GATE, _surface_q(surface_quantile),
-        int(monotone), gate, moves, suspects, bool(later_pass), int(row_from),
+        int(SURFACE_JOIN_MIN), int(monotone), gate, moves, suspects, bool(later_pass),
+        int(row_from),
         line.shape[0] if row_to is None else int(row_to), int(first_move)))
 
 
