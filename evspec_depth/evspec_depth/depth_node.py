@@ -55,7 +55,7 @@ LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'layer_surfaces', 'layer_extend', 'envelope',
                    'envelope_radius_px', 'envelope_near', 'envelope_surface_gate',
-                   'latency_block_px',
+                   'envelope_edge_screen', 'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
 """The DepthConfig fields that are depth_node parameters settable while it runs."""
@@ -236,6 +236,10 @@ class DepthNode(Node):
                 self, 'envelope_surface_gate', d.envelope_surface_gate,
                 'the envelope\'s latency-law gate also takes the facing latency the '
                 'pixel\'s same-surface neighbours show (dark edge pixels move back)'),
+            'envelope_edge_screen': declare_bool(
+                self, 'envelope_edge_screen', d.envelope_edge_screen,
+                'the envelope visits every edge pixel a neighbour shows half a line above '
+                'its surface (flank staircases one line per pixel)'),
             'latency_block_px': declare_int(self, 'latency_block_px', d.latency_block_px, 4,
                                             128, 'block size of the latency field [px]'),
             'reflectance_max': declare_float(self, 'reflectance_max', d.reflectance_max,

@@ -180,6 +180,34 @@ def test_both_late_edges_of_a_thin_twig_move_by_the_pixels_they_join(estimator, 
     np.testing.assert_array_equal(out[49][edges], line[edges])
 
 
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_the_edge_screen_visits_a_staircase_flank_the_neighbour_test_misses(estimator,
+                                                                            backend):
+    """A flank climbing one line per pixel: the edge column two lines late, the next one.
+
+    Where the edge pixel's 8-neighbours say at most one line below (not the 1.2 of the
+    neighbour test; in some rows their rounding says more), its window two: only the
+    edge screen has it visited, and it moves back. No pixel ends farther from its line.
+    """
+    g = estimator.geometry
+    line, depth, tmap, true, edge = _patch(g, 1.0, 30.0, 2, flank=slice(339, 340))
+    v, u = np.nonzero((true >= 0) & (np.arange(true.shape[1]) == 338)[None, :])
+    line[v, u] += 1
+    tmap[v, u] += np.float32(g.line_period_us)
+    depth[v, u] = ln._line_depth_numpy(line[v, u], g, (v, u))
+    out = {}
+    for screen in (se.EDGE_SCREEN_LINES, None):
+        lc, dc = line.copy(), depth.copy()
+        se.envelope_redecode(lc, dc, tmap, g, OFFSET_US, backend=backend, edge_screen=screen)
+        out[screen] = lc
+    fixed = {k: np.count_nonzero(np.abs(o[edge] - true[edge]) <= 1) for k, o in out.items()}
+    assert fixed[None] < 0.8 * edge.sum()
+    assert fixed[se.EDGE_SCREEN_LINES] == edge.sum()
+    lit = true >= 0
+    for o in out.values():
+        assert np.all(np.abs(o[lit] - true[lit]) <= np.abs(line[lit] - true[lit]))
+
+
 @pytest.mark.parametrize('quantile', [0.0, 0.25, 0.5, 1.0])
 def test_the_surface_excess_is_the_same_on_both_backends(estimator, quantile):
     """The window's same-surface latency quantile: numba = numpy, bit for bit.
@@ -611,19 +639,40 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
                         (near <= z_thr * (1 + 1e-6))
     usable = (z_thr > 0) & np.isfinite(z_thr)
     keep = (line >= 1) & (depth > 0) & (beyond | ~usable)
+    # the edge screen's pixels: an 8-neighbour off the surface (exact test) and a
+    # same-surface one more than 0.5 lines below (monotone −1: the portable rig's lines)
+    z = np.where((line >= 0) & (depth > 0) & np.isfinite(depth), depth, np.nan)
+    zpad = np.pad(z.astype(np.float64), 1, constant_values=np.nan)
+    rows, cols = np.mgrid[0:h, 0:w]
+    edge = np.zeros((h, w), bool)
+    below = np.zeros((h, w), bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv or du:
+                zj = zpad[1 + dv:1 + dv + h, 1 + du:1 + du + w]
+                same = se._same_surface(z.astype(np.float64), zj, se.REL_TOL)
+                edge |= ~same
+                with np.errstate(invalid='ignore'):
+                    below |= same & (line - se.line_at_depth(g, zj, (rows, cols)) > 0.5)
+    edge_keep = (line >= 1) & (depth > 0) & edge & below
     flags = np.zeros(w, np.uint8)
     extreme = np.empty(w, np.float32)
-    flagged = needed = 0
-    for v in range(1, h - 1):
-        kernels._envelope_row_candidates(line, depth, v, float(threshold[v, 0]), g.ray_a,
-                                         g.ray_b, g.line_centre, g.line_focal, g.coef_alpha,
-                                         g.coef_beta, monotone, extreme, flags)
-        assert np.all(flags[1:-1][keep[v, 1:-1]] == 1), f'row {v}'
-        flagged += int(flags[1:-1].sum())
-        needed += int(keep[v, 1:-1].sum())
-    assert 0 < needed <= flagged
-    if monotone < 0:
-        assert flagged <= 2 * needed        # and it screens (5 745 of 302 k here)
+    scratch = (np.empty(w, np.float32), np.empty(w, np.float32), np.empty(w, np.uint8))
+    for edge_threshold in (-1.0, 0.5):
+        flagged = needed = 0
+        want = keep if edge_threshold < 0 else (keep | (edge_keep if monotone < 0 else False))
+        for v in range(1, h - 1):
+            kernels._envelope_row_candidates(
+                line, depth, v, float(threshold[v, 0]), g.ray_a, g.ray_b, g.line_centre,
+                g.line_focal, g.coef_alpha, g.coef_beta, monotone, extreme, flags,
+                edge_threshold, se.REL_TOL, *scratch)
+            assert np.all(flags[1:-1][want[v, 1:-1]] == 1), f'row {v}'
+            flagged += int(flags[1:-1].sum())
+            needed += int(want[v, 1:-1].sum())
+        assert 0 < needed <= flagged
+        if monotone < 0:
+            assert flagged <= 2 * needed        # and it screens (5 745 of 302 k here)
+    assert np.count_nonzero(edge_keep & ~keep) > 0    # the edge screen adds pixels
 
 
 def _reference_line(k, depths, rank, li, threshold, a, b, g, monotone):

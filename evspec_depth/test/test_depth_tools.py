@@ -72,6 +72,8 @@ def test_tool_flags_switch_the_envelope_and_the_layer_split_off():
     assert default.envelope_surface_gate
     gate_off = depth_config(parser.parse_args(['--no-envelope-surface-gate']))
     assert gate_off.envelope and gate_off.envelope_near and not gate_off.envelope_surface_gate
+    assert default.envelope_edge_screen and gate_off.envelope_edge_screen
+    assert not depth_config(parser.parse_args(['--no-envelope-edge-screen'])).envelope_edge_screen
     off = depth_config(parser.parse_args(['--no-envelope', '--no-layer-split']))
     assert not off.envelope and not off.layer_split and off.refine
     near_off = depth_config(parser.parse_args(['--no-envelope-near', '--no-layer-extend']))

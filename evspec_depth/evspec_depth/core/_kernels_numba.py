@@ -1804,19 +1804,42 @@ SCREEN_MARGIN = 1e-4
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centre,
-                             line_focal, alpha, beta, monotone, column_extreme, out):
+                             line_focal, alpha, beta, monotone, column_extreme, out,
+                             edge_threshold, rel_tol, column_low, column_high, column_bad):
     """Flag (1) the pixels of interior row ``v`` that :func:`envelope_lines` must test.
 
     A superset of those that pass its neighbour screen: a pixel there needs a decoded line
     ≥ 1, a depth > 0 and, where the threshold depth ``z_thr`` is usable, an 8-neighbour
-    beyond it. Here the 3 × 3 maximum (monotone < 0; minimum when > 0) of the depth,
-    centre included, is compared with ``z_thr`` computed in float32 (eight AVX2 lanes) with
-    a relative margin of ``SCREEN_MARGIN`` (the float32 formula is off by a few 1e-7;
-    the scalar test's own margin is 1e-6); the edge columns are always flagged. Straight
-    loops that LLVM vectorises.
+    beyond it — or, with ``edge_threshold`` ≥ 0 (the edge screen), a 3 × 3 neighbourhood
+    that may hold a pixel off its surface (no line, no finite positive depth, or a depth
+    outside ``zi·(1 ± rel_tol/2)``: a superset of the exact test's) and a neighbour beyond
+    the depth of ``edge_threshold`` lines (``column_low`` / ``column_high`` float32,
+    ``column_bad`` uint8 (W,) scratch). Here the 3 × 3 maximum (monotone < 0; minimum
+    when > 0) of the depth, centre included, is compared with ``z_thr`` computed in
+    float32 (eight AVX2 lanes) with a relative margin of ``SCREEN_MARGIN`` (the float32
+    formula is off by a few 1e-7; the scalar test's own margin is 1e-6); the edge columns
+    are always flagged. Straight loops that LLVM vectorises.
     """
     width = line.shape[1]
     up, row, down = depth[v - 1], depth[v], depth[v + 1]
+    edges = edge_threshold >= 0.0
+    if edges:
+        l_up, l_row, l_down = line[v - 1], line[v], line[v + 1]
+        for u in range(width):
+            lo = np.float32(np.inf)
+            lo = up[u] if up[u] < lo else lo
+            lo = row[u] if row[u] < lo else lo
+            lo = down[u] if down[u] < lo else lo
+            column_low[u] = lo
+            hi = np.float32(-np.inf)
+            hi = up[u] if up[u] > hi else hi
+            hi = row[u] if row[u] > hi else hi
+            hi = down[u] if down[u] > hi else hi
+            column_high[u] = hi
+            bad = ((l_up[u] < 0) | (l_row[u] < 0) | (l_down[u] < 0)
+                   | ~(up[u] > 0.0) | ~(row[u] > 0.0) | ~(down[u] > 0.0)
+                   | ~(up[u] < np.inf) | ~(row[u] < np.inf) | ~(down[u] < np.inf))
+            column_bad[u] = np.uint8(bad)
     if monotone < 0:
         for u in range(width):
             m = np.float32(-np.inf)
@@ -1854,6 +1877,25 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
         else:
             beyond = e <= z_thr * high32
         out[u] = np.uint8((k >= 1) & (row[u] > 0) & (beyond | ~usable))
+    if edges:
+        thr_e = f32(edge_threshold + line_centre)
+        near_lo = f32(1.0 - 0.5 * rel_tol)
+        near_hi = f32(1.0 + 0.5 * rel_tol)
+        for u in range(1, width - 1):
+            lo = min(column_low[u - 1], min(column_low[u], column_low[u + 1]))
+            hi = max(column_high[u - 1], max(column_high[u], column_high[u + 1]))
+            bad = column_bad[u - 1] | column_bad[u] | column_bad[u + 1]
+            zi = row[u]
+            off = (bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi)
+            k = lines[u]
+            bt = (np.float32(k) - thr_e) * inv_focal32
+            z_e = (alpha32 + beta32 * bt) / (a_row[u] + b_row[u] * bt)
+            usable = (z_e > 0.0) & (z_e < np.inf)
+            if monotone < 0:
+                beyond = hi >= z_e * low32
+            else:
+                beyond = lo <= z_e * high32
+            out[u] |= np.uint8((k >= 1) & (zi > 0) & off & (beyond | ~usable))
     out[0] = 1
     out[width - 1] = 1
 
@@ -1904,8 +1946,8 @@ def _window_depths(depth, line, v, u, radius, lo, hi, zb, zt, quick, out):
 def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_count, lines,
                    ray_a, ray_b, line_centre, line_focal, alpha, beta, phase_even,
                    phase_odd, line_start, law_offset, cos_min, near_threshold, near_cos_min,
-                   near_mask, surface_quantile, surface_join_min, monotone, gate, moves,
-                   suspects, clear_suspects):
+                   near_mask, surface_quantile, surface_join_min, edge_screen, monotone,
+                   gate, moves, suspects, clear_suspects):
     """One lower-envelope pass (``core.surface_envelope``) → the moves, not applied.
 
     ``moves`` (≥ moved pixels, 3) int32 gets ``(v, u, new line)`` per moved pixel in
@@ -1924,6 +1966,11 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
     pixel's own latency refuses passes where the law allows it from the
     ``surface_quantile``-th of its same-surface window neighbours' latencies (on an edge,
     of the ``surface_join_min`` or more it joins; :func:`_surface_excess`); negative: off.
+    ``edge_screen`` ≥ 0: the edge screen — a pixel on its surface's edge (an 8-neighbour
+    off it, or outside the image) is also a suspect where a same-surface 8-neighbour says
+    more than ``min(threshold, edge_screen)`` lines below (:func:`_edge_suspect`); a
+    staircase of flank pixels one line apart hides a window two lines below from the
+    8-neighbour test; negative: off.
 
     ``monotone``: −1 when the line a pixel sees falls as depth grows at every pixel (no
     pole at z > 0), +1 when it rises, 0 unknown. With ±1 the suspect test first compares
@@ -1943,8 +1990,50 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
                                min_count, lines, ray_a, ray_b, line_centre, line_focal,
                                alpha, beta, phase_even, phase_odd, line_start, law_offset,
                                cos_min, near_threshold, near_cos_min, near_mask,
-                               surface_quantile, surface_join_min, monotone, gate, moves,
-                               suspects, clear_suspects, 0, line.shape[0], 0)
+                               surface_quantile, surface_join_min, edge_screen, monotone,
+                               gate, moves, suspects, clear_suspects, 0, line.shape[0], 0)
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _edge_suspect(line, depth, v, u, li, zi, threshold, rel_tol, a, b, line_centre,
+                  line_focal, alpha, beta):
+    """Tell whether pixel ``(v, u)`` is an edge suspect (the edge screen).
+
+    An 8-neighbour outside the image, without a line or off the surface of ``zi``
+    (:func:`_same_surface`) makes it an edge; then it is a suspect where a same-surface
+    8-neighbour's depth shows it more than ``threshold`` lines below ``li``. The first
+    loop decides the edge by multiplications where a neighbour lies within
+    ``zi·(1 ± rel_tol/2)`` (surely the same surface) and by the exact test elsewhere.
+    """
+    height, width = line.shape
+    low = zi * (1.0 - 0.5 * rel_tol)
+    high = zi * (1.0 + 0.5 * rel_tol)
+    edge = False
+    for y in range(v - 1, v + 2):
+        for x in range(u - 1, u + 2):
+            if y == v and x == u:
+                continue
+            if y < 0 or y >= height or x < 0 or x >= width or line[y, x] < 0:
+                edge = True
+                break
+            zj = np.float64(depth[y, x])
+            if not (low <= zj <= high) and not _same_surface(zi, zj, rel_tol):
+                edge = True
+                break
+        if edge:
+            break
+    if not edge:
+        return False
+    for y in range(max(v - 1, 0), min(v + 2, height)):
+        for x in range(max(u - 1, 0), min(u + 2, width)):
+            if (y == v and x == u) or line[y, x] < 0:
+                continue
+            zj = np.float64(depth[y, x])
+            if not _same_surface(zi, zj, rel_tol):
+                continue
+            if li - _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta) > threshold:
+                return True
+    return False
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
@@ -1996,8 +2085,8 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                         min_count, lines, ray_a, ray_b, line_centre, line_focal, alpha,
                         beta, phase_even, phase_odd, line_start, law_offset, cos_min,
                         near_threshold, near_cos_min, near_mask, surface_quantile,
-                        surface_join_min, monotone, gate, moves, suspects, clear_suspects,
-                        row_from, row_to, first_move):
+                        surface_join_min, edge_screen, monotone, gate, moves, suspects,
+                        clear_suspects, row_from, row_to, first_move):
     """:func:`envelope_lines` over rows ``[row_from, row_to)``, its moves from ``first_move``.
 
     A row's tests read only rows within ``radius`` of it (and its own gate and times), so
@@ -2017,6 +2106,10 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
     surface = surface_quantile >= 0.0
     surface_buf = np.empty(size * size)
     surface_joined = np.empty(size * size)
+    edges = edge_screen >= 0.0
+    column_low = np.empty(width, np.float32)
+    column_high = np.empty(width, np.float32)
+    column_bad = np.empty(width, np.uint8)
     changed = first_move
     gated = gate.size > 0
     track = suspects.size > 0
@@ -2042,9 +2135,12 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             if use_near:
                 for u in range(width):
                     row_near += np.int32(near_mask[v, u])
-            _envelope_row_candidates(line, depth, v, screen if row_near else far, ray_a,
-                                     ray_b, line_centre, line_focal, alpha, beta, monotone,
-                                     column_extreme, candidate)
+            row_threshold = screen if row_near else far
+            _envelope_row_candidates(line, depth, v, row_threshold, ray_a, ray_b,
+                                     line_centre, line_focal, alpha, beta, monotone,
+                                     column_extreme, candidate,
+                                     min(row_threshold, edge_screen) if edges else -1.0,
+                                     rel_tol, column_low, column_high, column_bad)
             if clear:
                 for u in range(width):
                     if not gated or gate[v, u]:
@@ -2095,6 +2191,7 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             use_thr = z_thr > 0.0 and math.isfinite(z_thr)
             z_lo = z_thr * (1.0 - 1e-6)
             z_hi = z_thr * (1.0 + 1e-6)
+            beyond = True
             if use_thr and 0 < v < height - 1 and 0 < u < width - 1:
                 # branch free: a suspect needs a neighbour beyond z_thr (the test below
                 # skips the others); most pixels have none
@@ -2108,26 +2205,31 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                               | (depth[v - 1, u + 1] <= z_hi) | (depth[v, u - 1] <= z_hi)
                               | (depth[v, u + 1] <= z_hi) | (depth[v + 1, u - 1] <= z_hi)
                               | (depth[v + 1, u] <= z_hi) | (depth[v + 1, u + 1] <= z_hi))
-                if not beyond:
+                if not beyond and not edges:
                     continue
             suspect = False
-            for dv in range(-1, 2):
-                y = v + dv
-                if y < 0 or y >= height:
-                    continue
-                for du in range(-1, 2):
-                    x = u + du
-                    if (dv == 0 and du == 0) or x < 0 or x >= width:
+            # (not beyond: only the edge screen below can make it a suspect)
+            if beyond:
+                for dv in range(-1, 2):
+                    y = v + dv
+                    if y < 0 or y >= height:
                         continue
-                    zj = np.float64(depth[y, x])
-                    if use_thr and ((monotone < 0 and zj < z_lo)
-                                    or (monotone > 0 and zj > z_hi)):
-                        continue
-                    if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
-                        continue
-                    c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
-                    if li - c > threshold:
-                        suspect = True
+                    for du in range(-1, 2):
+                        x = u + du
+                        if (dv == 0 and du == 0) or x < 0 or x >= width:
+                            continue
+                        zj = np.float64(depth[y, x])
+                        if use_thr and ((monotone < 0 and zj < z_lo)
+                                        or (monotone > 0 and zj > z_hi)):
+                            continue
+                        if line[y, x] < 0 or not (zj > 0) or abs(zi / zj - 1.0) >= rel_tol:
+                            continue
+                        c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
+                        if li - c > threshold:
+                            suspect = True
+            if not suspect and edges:
+                suspect = _edge_suspect(line, depth, v, u, li, zi, min(threshold, edge_screen),
+                                        rel_tol, a, b, line_centre, line_focal, alpha, beta)
             if not suspect:
                 continue
             if track:

@@ -60,9 +60,11 @@ class DepthConfig:
     lines too late (grazing flanks of a dark surface) onto the lower envelope of their
     surface (:mod:`.surface_envelope`) from the neighbours within ``envelope_radius_px``,
     with ``envelope_near`` also the layer's dark pixels only 1.0–1.2 lines too late (its
-    near rule) and with ``envelope_surface_gate`` a latency-law gate that also takes the
+    near rule), with ``envelope_surface_gate`` a latency-law gate that also takes the
     facing latency its same-surface neighbours show (:data:`.surface_envelope.
-    SURFACE_QUANTILE`); ``reflectance_max`` and
+    SURFACE_QUANTILE`) and with ``envelope_edge_screen`` every edge pixel a neighbour
+    shows half a line above its surface visited (:data:`.surface_envelope.
+    EDGE_SCREEN_LINES`); ``reflectance_max`` and
     ``latency_tolerance_us``: the latency floor rule; ``pixel_floor`` (+
     ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
     split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
@@ -86,6 +88,7 @@ class DepthConfig:
     envelope_radius_px: int = 3
     envelope_near: bool = True
     envelope_surface_gate: bool = True
+    envelope_edge_screen: bool = True
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     pixel_floor: bool = True
@@ -661,7 +664,8 @@ class DepthEstimator:
                                          radius=c.envelope_radius_px, backend=self.backend,
                                          monotone=self._monotone, gate=gate,
                                          first_pass=first, near_mask=layer_pixels,
-                                         surface_quantile=self._surface_quantile())
+                                         surface_quantile=self._surface_quantile(),
+                                         edge_screen=self._edge_screen())
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -951,6 +955,10 @@ class DepthEstimator:
         """Return the envelope's surface-gate quantile, or None with the gate off."""
         return se.SURFACE_QUANTILE if self.config.envelope_surface_gate else None
 
+    def _edge_screen(self):
+        """Return the envelope's edge-screen threshold [lines], or None with it off."""
+        return se.EDGE_SCREEN_LINES if self.config.envelope_edge_screen else None
+
     def _gate_wanted(self):
         return bool(self.config.envelope and self.use_envelope_gate)
 
@@ -1046,7 +1054,7 @@ class DepthEstimator:
                 early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE,
                 row_from=early.envelope_rows, row_to=envelope_to,
                 first_move=early.envelope_count, radius=c.envelope_radius_px,
-                surface_quantile=self._surface_quantile())
+                surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())
             early.envelope_rows = envelope_to
         lag = c.refine_half_window if c.refine else 0
         step_to = rows if lag else rows - 1

@@ -37,6 +37,13 @@ below the new line) when there are at least :data:`SURFACE_JOIN_MIN`: both edges
 twig 3 px wide fire late, and they would be two thirds of its window (section "Surface
 gate" of doc/measurements.md). It can only let more moves pass than ``L_now`` alone.
 
+Edge screen: the window is read only for suspects — an 8-neighbour on the surface says
+more than the threshold below. On a round twig's flank the lines climb one per pixel
+towards the edge, so an edge pixel two lines above its window's reference may have no
+8-neighbour more than 1.0–1.1 lines below; with ``edge_screen`` an edge pixel (an
+8-neighbour off its surface) is a suspect from :data:`EDGE_SCREEN_LINES`. The move
+itself is decided by the window as for every pixel.
+
 Near rule: a thin object's pixel (one the layer split decoded again, ``near_mask``) only
 ``near_threshold`` (1.0) to ``threshold`` (1.2) lines above its reference moves too, under
 a stricter gate, ``near_cos_min`` (0.3) for ``cos_min``: the flanks of dark bark one line
@@ -83,6 +90,12 @@ lines (negative: the pixel's own only). Session 23, branch at 1 m, seeds 0–2, 
 0.443 → 0.339 cm with the 25th percentile; the 10th gave 0.391 (a neighbour a line late
 reads as a bright one), the 50th and 75th as good on the branch but the wire lamp
 0.298 → 0.303 / 0.324 (doc/measurements.md, "Surface gate")."""
+EDGE_SCREEN_LINES = 0.5
+"""The edge screen (module doc): a pixel on its surface's edge is visited where a
+same-surface 8-neighbour says more than this many lines below (the far threshold, 1.2,
+elsewhere). Session 23, five seeds, 1 m: branch 0.334 → 0.306 cm (bright 0.328 → 0.308),
+the same for any value in 0.4–0.8; for every pixel at 0.9 the statue at 1 m read 0.140
+→ 0.151 (doc/measurements.md, "Surface gate")."""
 SURFACE_JOIN_MIN = 3
 """Neighbours at or below an edge pixel's new line that the surface gate takes alone.
 Session 23, five seeds, 1 m: branch 0.380 → 0.334 cm (bright 0.332 → 0.328), the wires
@@ -163,7 +176,7 @@ def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, radius, rel_tol
 
 def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_tol,
                          min_count, law_offset, cos_min, near_threshold, near_cos_min,
-                         near_mask, surface_quantile=-1.0):
+                         near_mask, surface_quantile=-1.0, edge_screen=-1.0):
     height, width = line.shape
     valid = (line >= 0) & np.isfinite(depth) & (depth > 0)
     z = np.where(valid, depth, np.nan).astype(np.float64)
@@ -183,14 +196,23 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     far = threshold
     threshold = np.where(near, near_threshold, far)
     # suspects: an 8-neighbour on the same surface says more than `threshold` lines below
+    # (with the edge screen, on an edge, more than min(threshold, edge_screen) lines)
     suspect = np.zeros(vi.size, bool)
+    edge = np.zeros(vi.size, bool)
+    edge_below = np.zeros(vi.size, bool)
+    edge_threshold = np.minimum(threshold, edge_screen)
     for dv in (-1, 0, 1):
         for du in (-1, 0, 1):
             if dv == 0 and du == 0:
                 continue
             zj = pad[vi + radius + dv, ui + radius + du]
             c = line_at_depth(g, zj, (vi, ui))
-            suspect |= _same_surface(zi, zj, rel_tol) & (li - c > threshold)
+            same = _same_surface(zi, zj, rel_tol)
+            suspect |= same & (li - c > threshold)
+            edge |= ~same
+            edge_below |= same & (li - c > edge_threshold)
+    if edge_screen >= 0:
+        suspect |= edge & edge_below
     vi, ui, zi, li, near = vi[suspect], ui[suspect], zi[suspect], li[suspect], near[suspect]
     threshold = threshold[suspect]
     out = line.copy()
@@ -254,6 +276,11 @@ def _surface_q(surface_quantile):
     return -1.0 if surface_quantile is None else float(surface_quantile)
 
 
+def _screen(edge_screen):
+    """Return the kernels' edge-screen threshold: a float, negative for off (None)."""
+    return -1.0 if edge_screen is None else float(edge_screen)
+
+
 def gate_cos_min(surface_quantile, cos_min=COS_MIN):
     """``cos_min`` for the decode's gate flags (``decode_lines_split``'s ``out_gate``).
 
@@ -290,7 +317,8 @@ def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gat
                        radius=RADIUS_PX, quantile=QUANTILE, threshold=THRESHOLD_LINES,
                        rel_tol=REL_TOL, min_count=MIN_COUNT, cos_min=COS_MIN,
                        near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
-                       near_mask=None, surface_quantile=SURFACE_QUANTILE):
+                       near_mask=None, surface_quantile=SURFACE_QUANTILE,
+                       edge_screen=EDGE_SCREEN_LINES):
     """One envelope pass over rows ``[row_from, row_to)`` with the numba kernel, moves not applied.
 
     The arguments of :func:`envelope_redecode` (``gate``, ``suspects``: (H, W) uint8 or
@@ -306,8 +334,8 @@ def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gat
         g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us, g.line_start_us,
         float(law_offset_us), float(cos_min), float(near_threshold), float(near_cos_min),
         near_mask if near_mask is not None else _NO_GATE, _surface_q(surface_quantile),
-        int(SURFACE_JOIN_MIN), int(monotone), gate, moves, suspects, bool(later_pass),
-        int(row_from),
+        int(SURFACE_JOIN_MIN), _screen(edge_screen), int(monotone), gate, moves, suspects,
+        bool(later_pass), int(row_from),
         line.shape[0] if row_to is None else int(row_to), int(first_move)))
 
 
@@ -316,7 +344,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                       min_count=MIN_COUNT, cos_min=COS_MIN, iterations=ITERATIONS,
                       backend=None, monotone=None, gate=None, first_pass=None,
                       near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
-                      near_mask=None, surface_quantile=SURFACE_QUANTILE):
+                      near_mask=None, surface_quantile=SURFACE_QUANTILE,
+                      edge_screen=EDGE_SCREEN_LINES):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
@@ -328,6 +357,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     ``near_cos_min`` (a ``near_threshold`` ≥ ``threshold`` leaves the far rule alone).
     ``surface_quantile``: the surface gate (:data:`SURFACE_QUANTILE`; None or negative:
     the pixel's own latency only — then the decode's gate flags may use ``cos_min``).
+    ``edge_screen``: the edge screen (:data:`EDGE_SCREEN_LINES`; None or negative: off).
     ``monotone`` (numba path): the :func:`line_depth_monotonicity` shortcut (None = from
     the geometry, 0 = always the exact test); ``gate`` (numba path, (H, W) uint8 or
     None): the decode's latency-law gate flags (0 = cannot move; moved pixels are set to
@@ -364,7 +394,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                 quantile=quantile, threshold=threshold, rel_tol=rel_tol,
                 min_count=min_count, cos_min=cos_min, near_threshold=near_threshold,
                 near_cos_min=near_cos_min, near_mask=near_mask,
-                surface_quantile=surface_quantile)
+                surface_quantile=surface_quantile, edge_screen=edge_screen)
             if not changed:
                 break
             numba_kernels().envelope_apply(moves, changed, line, depth, decode_gate,
@@ -376,7 +406,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                                                 float(rel_tol), int(min_count),
                                                 float(law_offset_us), float(cos_min),
                                                 float(near_threshold), float(near_cos_min),
-                                                near_mask, _surface_q(surface_quantile))
+                                                near_mask, _surface_q(surface_quantile),
+                                                _screen(edge_screen))
             if not changed:
                 break
             v, u = np.nonzero(new != line)

@@ -54,6 +54,9 @@ def add_depth_options(parser):
                         help='the envelope\'s latency-law gate from the pixel\'s own '
                              'latency only (dark edge pixels the decode left at a small '
                              'excess stay lines too late)')
+    parser.add_argument('--no-envelope-edge-screen', action='store_true',
+                        help='the envelope visits edge pixels only where a neighbour shows '
+                             'them 1.2 lines above their surface, as every other pixel')
     parser.add_argument('--no-layer-split', action='store_true',
                         help='one latency per block (faster; thin objects in front of a '
                              'wall get the wall\'s latency)')
@@ -89,6 +92,7 @@ def depth_config(args, **overrides):
                                              DepthConfig.envelope_radius_px),
                   envelope_near=not getattr(args, 'no_envelope_near', False),
                   envelope_surface_gate=not getattr(args, 'no_envelope_surface_gate', False),
+                  envelope_edge_screen=not getattr(args, 'no_envelope_edge_screen', False),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   layer_surfaces=not getattr(args, 'no_layer_surfaces', False),
                   layer_extend=not getattr(args, 'no_layer_extend', False),
