@@ -55,7 +55,7 @@ LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
                    'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'layer_surfaces', 'layer_extend', 'envelope',
                    'envelope_radius_px', 'envelope_near', 'envelope_surface_gate',
-                   'envelope_edge_screen', 'latency_block_px',
+                   'envelope_edge_screen', 'envelope_passes', 'latency_block_px',
                    'reflectance_max', 'latency_tolerance_us', 'pixel_floor',
                    'pixel_floor_tolerance_us', 'surface_support_lines')
 """The DepthConfig fields that are depth_node parameters settable while it runs."""
@@ -229,6 +229,9 @@ class DepthNode(Node):
                                               d.envelope_radius_px, 1, 10,
                                               'neighbours within this many pixels set the '
                                               'lower envelope [px]'),
+            'envelope_passes': declare_int(self, 'envelope_passes', d.envelope_passes, 1, 6,
+                                           'Jacobi passes of the lower envelope (each after '
+                                           'the first visits only what a move can change)'),
             'envelope_near': declare_bool(self, 'envelope_near', d.envelope_near,
                                           'the envelope also moves thin objects\' dark '
                                           'pixels only 1.0-1.2 lines too late'),

@@ -603,6 +603,29 @@ def test_the_pipeline_passes_its_envelope_radius(calib, monkeypatch):
         assert seen[-1] == radius
 
 
+def test_the_pipeline_passes_its_envelope_passes_and_switches(calib, monkeypatch):
+    """``envelope_passes`` (default 3, 1–6), the surface gate and the edge screen reach it."""
+    from evspec_depth.core.pipeline import DepthConfig, DepthConfigError, DepthEstimator
+    seen = []
+    real = se.envelope_redecode
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs.get('iterations'), kwargs.get('surface_quantile'),
+                     kwargs.get('edge_screen')))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(se, 'envelope_redecode', spy)
+    assert DepthConfig().envelope_passes == se.ITERATIONS == 3
+    for passes, gate, screen in ((1, True, True), (3, False, True), (6, True, False)):
+        DepthEstimator(calib, DepthConfig(envelope_passes=passes, envelope_surface_gate=gate,
+                                          envelope_edge_screen=screen)).warm_up()
+        assert seen[-1] == (passes, se.SURFACE_QUANTILE if gate else None,
+                            se.EDGE_SCREEN_LINES if screen else None)
+    for bad in (0, 7, 2.5):
+        with pytest.raises(DepthConfigError, match='envelope_passes'):
+            DepthConfig(envelope_passes=bad).validated()
+
+
 @pytest.mark.parametrize('monotone', [-1, 1])
 def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monotone):
     """The vectorised row screen is a superset of the scalar neighbour test, and selective.
@@ -657,21 +680,26 @@ def test_dense_row_screen_flags_every_pixel_the_scalar_screen_keeps(calib, monot
     edge_keep = (line >= 1) & (depth > 0) & edge & below
     flags = np.zeros(w, np.uint8)
     extreme = np.empty(w, np.float32)
-    scratch = (np.empty(w, np.float32), np.empty(w, np.float32), np.empty(w, np.uint8))
-    for edge_threshold in (-1.0, 0.5):
+    scratch = (np.empty(w, np.float32), np.empty(w, np.float32), np.empty(w, np.uint8),
+               np.empty(w, np.uint8))
+    flagged_by = {}
+    for edge_screen in (False, True):
         flagged = needed = 0
-        want = keep if edge_threshold < 0 else (keep | (edge_keep if monotone < 0 else False))
+        want = (keep | (edge_keep if monotone < 0 else False)) if edge_screen else keep
         for v in range(1, h - 1):
             kernels._envelope_row_candidates(
                 line, depth, v, float(threshold[v, 0]), g.ray_a, g.ray_b, g.line_centre,
                 g.line_focal, g.coef_alpha, g.coef_beta, monotone, extreme, flags,
-                edge_threshold, se.REL_TOL, *scratch)
+                edge_screen, se.REL_TOL, *scratch)
             assert np.all(flags[1:-1][want[v, 1:-1]] == 1), f'row {v}'
             flagged += int(flags[1:-1].sum())
             needed += int(want[v, 1:-1].sum())
         assert 0 < needed <= flagged
-        if monotone < 0:
+        if monotone < 0 and not edge_screen:
             assert flagged <= 2 * needed        # and it screens (5 745 of 302 k here)
+        flagged_by[edge_screen] = flagged
+    if monotone < 0:        # the edge screen adds the edges only (the branch: ≈ 1 %)
+        assert 0 < flagged_by[True] - flagged_by[False] < 0.03 * h * w
     assert np.count_nonzero(edge_keep & ~keep) > 0    # the edge screen adds pixels
 
 

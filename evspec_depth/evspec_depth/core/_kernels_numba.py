@@ -1805,42 +1805,38 @@ SCREEN_MARGIN = 1e-4
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centre,
                              line_focal, alpha, beta, monotone, column_extreme, out,
-                             edge_threshold, rel_tol, column_low, column_high, column_bad):
+                             edge_screen, rel_tol, column_low, column_high, column_bad,
+                             edge_out):
     """Flag (1) the pixels of interior row ``v`` that :func:`envelope_lines` must test.
 
     A superset of those that pass its neighbour screen: a pixel there needs a decoded line
     ≥ 1, a depth > 0 and, where the threshold depth ``z_thr`` is usable, an 8-neighbour
-    beyond it — or, with ``edge_threshold`` ≥ 0 (the edge screen), a 3 × 3 neighbourhood
-    that may hold a pixel off its surface (no line, no finite positive depth, or a depth
-    outside ``zi·(1 ± rel_tol/2)``: a superset of the exact test's) and a neighbour beyond
-    the depth of ``edge_threshold`` lines (``column_low`` / ``column_high`` float32,
-    ``column_bad`` uint8 (W,) scratch). Here the 3 × 3 maximum (monotone < 0; minimum
-    when > 0) of the depth, centre included, is compared with ``z_thr`` computed in
-    float32 (eight AVX2 lanes) with a relative margin of ``SCREEN_MARGIN`` (the float32
-    formula is off by a few 1e-7; the scalar test's own margin is 1e-6); the edge columns
-    are always flagged. Straight loops that LLVM vectorises.
+    beyond it — or, with ``edge_screen`` (the edge screen), a 3 × 3 neighbourhood that
+    may hold a pixel off its surface: no line, no finite positive depth, or a depth
+    outside ``zi·(1 ± rel_tol/2)`` (a superset of the exact test's; ``column_low`` /
+    ``column_high`` float32, ``column_bad`` uint8 (W,) scratch), also flagged in
+    ``edge_out`` (W,) uint8 (the scalar loop tests the edge there only). Here the 3 × 3 maximum
+    (monotone < 0; minimum when > 0) of the depth, centre included, is compared with
+    ``z_thr`` computed in float32 (eight AVX2 lanes) with a relative margin of
+    ``SCREEN_MARGIN`` (the float32 formula is off by a few 1e-7; the scalar test's own
+    margin is 1e-6); the edge columns are always flagged. Straight loops that LLVM
+    vectorises.
     """
     width = line.shape[1]
     up, row, down = depth[v - 1], depth[v], depth[v + 1]
-    edges = edge_threshold >= 0.0
-    if edges:
+    if edge_screen:
         l_up, l_row, l_down = line[v - 1], line[v], line[v + 1]
         for u in range(width):
-            lo = np.float32(np.inf)
-            lo = up[u] if up[u] < lo else lo
-            lo = row[u] if row[u] < lo else lo
-            lo = down[u] if down[u] < lo else lo
-            column_low[u] = lo
-            hi = np.float32(-np.inf)
-            hi = up[u] if up[u] > hi else hi
-            hi = row[u] if row[u] > hi else hi
-            hi = down[u] if down[u] > hi else hi
-            column_high[u] = hi
-            bad = ((l_up[u] < 0) | (l_row[u] < 0) | (l_down[u] < 0)
-                   | ~(up[u] > 0.0) | ~(row[u] > 0.0) | ~(down[u] > 0.0)
-                   | ~(up[u] < np.inf) | ~(row[u] < np.inf) | ~(down[u] < np.inf))
-            column_bad[u] = np.uint8(bad)
-    if monotone < 0:
+            a, b, c = up[u], row[u], down[u]
+            low = min(a, min(b, c))
+            high = max(a, max(b, c))
+            column_low[u] = low
+            column_high[u] = high
+            column_extreme[u] = high if monotone < 0 else low
+            finite = ((a > 0.0) & (a < np.inf) & (b > 0.0) & (b < np.inf)
+                      & (c > 0.0) & (c < np.inf))
+            column_bad[u] = np.uint8(((l_up[u] | l_row[u] | l_down[u]) < 0) | ~finite)
+    elif monotone < 0:
         for u in range(width):
             m = np.float32(-np.inf)
             m = up[u] if up[u] > m else m
@@ -1877,8 +1873,7 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
         else:
             beyond = e <= z_thr * high32
         out[u] = np.uint8((k >= 1) & (row[u] > 0) & (beyond | ~usable))
-    if edges:
-        thr_e = f32(edge_threshold + line_centre)
+    if edge_screen:
         near_lo = f32(1.0 - 0.5 * rel_tol)
         near_hi = f32(1.0 + 0.5 * rel_tol)
         for u in range(1, width - 1):
@@ -1886,16 +1881,11 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             hi = max(column_high[u - 1], max(column_high[u], column_high[u + 1]))
             bad = column_bad[u - 1] | column_bad[u] | column_bad[u + 1]
             zi = row[u]
-            off = (bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi)
-            k = lines[u]
-            bt = (np.float32(k) - thr_e) * inv_focal32
-            z_e = (alpha32 + beta32 * bt) / (a_row[u] + b_row[u] * bt)
-            usable = (z_e > 0.0) & (z_e < np.inf)
-            if monotone < 0:
-                beyond = hi >= z_e * low32
-            else:
-                beyond = lo <= z_e * high32
-            out[u] |= np.uint8((k >= 1) & (zi > 0) & off & (beyond | ~usable))
+            off = np.uint8((bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi))
+            edge_out[u] = off
+            out[u] |= np.uint8((lines[u] >= 1) & (zi > 0)) & off
+        edge_out[0] = 1
+        edge_out[width - 1] = 1
     out[0] = 1
     out[width - 1] = 1
 
@@ -2110,6 +2100,7 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
     column_low = np.empty(width, np.float32)
     column_high = np.empty(width, np.float32)
     column_bad = np.empty(width, np.uint8)
+    edge_candidate = np.ones(width, np.uint8)      # a dense row's possible edges
     changed = first_move
     gated = gate.size > 0
     track = suspects.size > 0
@@ -2138,9 +2129,8 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             row_threshold = screen if row_near else far
             _envelope_row_candidates(line, depth, v, row_threshold, ray_a, ray_b,
                                      line_centre, line_focal, alpha, beta, monotone,
-                                     column_extreme, candidate,
-                                     min(row_threshold, edge_screen) if edges else -1.0,
-                                     rel_tol, column_low, column_high, column_bad)
+                                     column_extreme, candidate, edges, rel_tol,
+                                     column_low, column_high, column_bad, edge_candidate)
             if clear:
                 for u in range(width):
                     if not gated or gate[v, u]:
@@ -2227,7 +2217,7 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
                         c = _line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
                         if li - c > threshold:
                             suspect = True
-            if not suspect and edges:
+            if not suspect and edges and (not dense or edge_candidate[u]):
                 suspect = _edge_suspect(line, depth, v, u, li, zi, min(threshold, edge_screen),
                                         rel_tol, a, b, line_centre, line_focal, alpha, beta)
             if not suspect:

@@ -64,7 +64,7 @@ class DepthConfig:
     facing latency its same-surface neighbours show (:data:`.surface_envelope.
     SURFACE_QUANTILE`) and with ``envelope_edge_screen`` every edge pixel a neighbour
     shows half a line above its surface visited (:data:`.surface_envelope.
-    EDGE_SCREEN_LINES`); ``reflectance_max`` and
+    EDGE_SCREEN_LINES`), in ``envelope_passes`` Jacobi passes; ``reflectance_max`` and
     ``latency_tolerance_us``: the latency floor rule; ``pixel_floor`` (+
     ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
     split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
@@ -89,6 +89,7 @@ class DepthConfig:
     envelope_near: bool = True
     envelope_surface_gate: bool = True
     envelope_edge_screen: bool = True
+    envelope_passes: int = 3
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     pixel_floor: bool = True
@@ -110,7 +111,7 @@ class DepthConfig:
             _fail('time_statistic', self.time_statistic, f'one of {TIME_STATISTICS}')
         checks = {
             'cluster_us': (0.1, 1000.0), 'latency_block_px': (4, 128),
-            'latency_step': (1, 8), 'envelope_radius_px': (1, 10),
+            'latency_step': (1, 8), 'envelope_radius_px': (1, 10), 'envelope_passes': (1, 6),
             'reflectance_max': (1e-3, 10.0), 'latency_tolerance_us': (0.0, 100.0),
             'pixel_floor_tolerance_us': (0.0, 100.0),
             'refine_half_window': (1, 50), 'refine_jump_lines': (1, 50),
@@ -665,7 +666,8 @@ class DepthEstimator:
                                          monotone=self._monotone, gate=gate,
                                          first_pass=first, near_mask=layer_pixels,
                                          surface_quantile=self._surface_quantile(),
-                                         edge_screen=self._edge_screen())
+                                         edge_screen=self._edge_screen(),
+                                         iterations=c.envelope_passes)
         ms['envelope'] = 1e3 * (time.perf_counter() - t)
         support = c.min_support if c.outlier_filter else 0
         t = time.perf_counter()
@@ -1051,7 +1053,7 @@ class DepthEstimator:
                 early.line_int, self._buffers()['depth0'], tmap, self.geometry,
                 early.prior.offset_us, self._monotone, self._buffers()['gate'],
                 early.envelope_moves,
-                early.envelope_suspects if se.ITERATIONS > 1 else se._NO_GATE,
+                early.envelope_suspects if c.envelope_passes > 1 else se._NO_GATE,
                 row_from=early.envelope_rows, row_to=envelope_to,
                 first_move=early.envelope_count, radius=c.envelope_radius_px,
                 surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())

@@ -54,6 +54,9 @@ def add_depth_options(parser):
                         help='the envelope\'s latency-law gate from the pixel\'s own '
                              'latency only (dark edge pixels the decode left at a small '
                              'excess stay lines too late)')
+    passes = DepthConfig.envelope_passes
+    parser.add_argument('--envelope-passes', type=int, default=passes,
+                        help=f'Jacobi passes of the lower envelope (default {passes})')
     parser.add_argument('--no-envelope-edge-screen', action='store_true',
                         help='the envelope visits edge pixels only where a neighbour shows '
                              'them 1.2 lines above their surface, as every other pixel')
@@ -93,6 +96,7 @@ def depth_config(args, **overrides):
                   envelope_near=not getattr(args, 'no_envelope_near', False),
                   envelope_surface_gate=not getattr(args, 'no_envelope_surface_gate', False),
                   envelope_edge_screen=not getattr(args, 'no_envelope_edge_screen', False),
+                  envelope_passes=getattr(args, 'envelope_passes', DepthConfig.envelope_passes),
                   layer_split=not getattr(args, 'no_layer_split', False),
                   layer_surfaces=not getattr(args, 'no_layer_surfaces', False),
                   layer_extend=not getattr(args, 'no_layer_extend', False),
