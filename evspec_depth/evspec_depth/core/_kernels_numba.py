@@ -1856,6 +1856,8 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
     thr32 = f32(threshold + line_centre)
     inv_focal32, alpha32, beta32 = f32(1.0 / line_focal), f32(alpha), f32(beta)
     low32, high32 = f32(1.0 - SCREEN_MARGIN), f32(1.0 + SCREEN_MARGIN)
+    near_lo = f32(1.0 - 0.5 * rel_tol)
+    near_hi = f32(1.0 + 0.5 * rel_tol)
     for u in range(1, width - 1):
         left, mid, right = column_extreme[u - 1], column_extreme[u], column_extreme[u + 1]
         if monotone < 0:
@@ -1865,6 +1867,7 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             e = left if left < mid else mid
             e = right if right < e else e
         k = lines[u]
+        zi = row[u]
         bt = (np.float32(k) - thr32) * inv_focal32
         z_thr = (alpha32 + beta32 * bt) / (a_row[u] + b_row[u] * bt)
         usable = (z_thr > 0.0) & (z_thr < np.inf)
@@ -1872,18 +1875,15 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             beyond = e >= z_thr * low32
         else:
             beyond = e <= z_thr * high32
-        out[u] = np.uint8((k >= 1) & (row[u] > 0) & (beyond | ~usable))
-    if edge_screen:
-        near_lo = f32(1.0 - 0.5 * rel_tol)
-        near_hi = f32(1.0 + 0.5 * rel_tol)
-        for u in range(1, width - 1):
+        off = False
+        if edge_screen:
             lo = min(column_low[u - 1], min(column_low[u], column_low[u + 1]))
             hi = max(column_high[u - 1], max(column_high[u], column_high[u + 1]))
             bad = column_bad[u - 1] | column_bad[u] | column_bad[u + 1]
-            zi = row[u]
-            off = np.uint8((bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi))
-            edge_out[u] = off
-            out[u] |= np.uint8((lines[u] >= 1) & (zi > 0)) & off
+            off = (bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi)
+            edge_out[u] = np.uint8(off)
+        out[u] = np.uint8((k >= 1) & (zi > 0) & (beyond | ~usable | off))
+    if edge_screen:
         edge_out[0] = 1
         edge_out[width - 1] = 1
     out[0] = 1
