@@ -604,7 +604,7 @@ def test_the_pipeline_passes_its_envelope_radius(calib, monkeypatch):
 
 
 def test_the_pipeline_passes_its_envelope_passes_and_switches(calib, monkeypatch):
-    """``envelope_passes`` (default 3, 1–6), the surface gate and the edge screen reach it."""
+    """``envelope_passes`` (default 2, 1–6), the surface gate and the edge screen reach it."""
     from evspec_depth.core.pipeline import DepthConfig, DepthConfigError, DepthEstimator
     seen = []
     real = se.envelope_redecode
@@ -615,7 +615,7 @@ def test_the_pipeline_passes_its_envelope_passes_and_switches(calib, monkeypatch
         return real(*args, **kwargs)
 
     monkeypatch.setattr(se, 'envelope_redecode', spy)
-    assert DepthConfig().envelope_passes == se.ITERATIONS == 3
+    assert DepthConfig().envelope_passes == se.ITERATIONS == 2
     for passes, gate, screen in ((1, True, True), (3, False, True), (6, True, False)):
         DepthEstimator(calib, DepthConfig(envelope_passes=passes, envelope_surface_gate=gate,
                                           envelope_edge_screen=screen)).warm_up()

@@ -74,8 +74,8 @@ def test_tool_flags_switch_the_envelope_and_the_layer_split_off():
     assert gate_off.envelope and gate_off.envelope_near and not gate_off.envelope_surface_gate
     assert default.envelope_edge_screen and gate_off.envelope_edge_screen
     assert not depth_config(parser.parse_args(['--no-envelope-edge-screen'])).envelope_edge_screen
-    assert default.envelope_passes == 3
-    assert depth_config(parser.parse_args(['--envelope-passes', '2'])).envelope_passes == 2
+    assert default.envelope_passes == 2
+    assert depth_config(parser.parse_args(['--envelope-passes', '3'])).envelope_passes == 3
     off = depth_config(parser.parse_args(['--no-envelope', '--no-layer-split']))
     assert not off.envelope and not off.layer_split and off.refine
     near_off = depth_config(parser.parse_args(['--no-envelope-near', '--no-layer-extend']))

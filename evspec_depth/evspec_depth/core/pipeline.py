@@ -89,7 +89,7 @@ class DepthConfig:
     envelope_near: bool = True
     envelope_surface_gate: bool = True
     envelope_edge_screen: bool = True
-    envelope_passes: int = 3
+    envelope_passes: int = 2
     reflectance_max: float = 1.0
     latency_tolerance_us: float = 4.0
     pixel_floor: bool = True

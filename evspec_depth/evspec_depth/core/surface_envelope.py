@@ -81,12 +81,13 @@ REL_TOL = 0.1
 let the globe's back wires and the canopy's farther leaves pull pixels onto their lines
 (session 10 sweep: doc/measurements.md, "Per-pixel latency floor")."""
 MIN_COUNT = 5
-ITERATIONS = 3
+ITERATIONS = 2
 """Jacobi passes (``DepthConfig.envelope_passes``). Session 23, with the surface gate and
 the edge screen, branch 1 m over seeds 0–4 / held-out seeds 5–9 [cm]: 2 passes 0.306 /
 0.286 (bright 0.308 / 0.315), 3 passes 0.299 / 0.277 (0.295 / 0.302), 4 passes 0.305 /
-0.272 (–/ 0.298); each pass after the first visits only what a move can change, but on
-the canopy the third costs ≈ 15 ms (doc/measurements.md, "Surface gate")."""
+0.272 (–/ 0.298) — but the canopy sample with 3 passes: per-pixel RMSE 1.95 → 2.03 cm,
+at ``reflectance_max`` 0.15 1.65 → 1.88 cm, +13 ms a scan; so 2 (doc/measurements.md,
+"Surface gate")."""
 COS_MIN = 0.15
 SURFACE_QUANTILE = 0.25
 """The surface gate (module doc): the gate's facing latency is at least this quantile
