@@ -232,20 +232,32 @@ def test_the_surface_excess_is_the_same_on_both_backends(estimator, quantile):
     vi, ui = np.nonzero(true >= 0)
     zi = depth[vi, ui].astype(np.float64)
     new = np.maximum(line[vi, ui], true[vi, ui]) - rng.integers(0, 6, vi.size)
-    want = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, 3, se.REL_TOL,
-                                    OFFSET_US, quantile)
+    edge = np.array([kernels._is_edge(line, depth, int(a), int(b), float(z), se.REL_TOL)
+                     for a, b, z in zip(vi, ui, zi)])
+    assert 0 < edge.sum() < edge.size
+    # the edge is the numpy pass's: an 8-neighbour outside, undecoded or off the surface
+    z = np.where((line >= 0) & np.isfinite(depth) & (depth > 0), depth, np.nan)
+    pad = np.pad(z.astype(np.float64), 1, constant_values=np.nan)
+    edge_numpy = np.zeros(vi.size, bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            if dv or du:
+                edge_numpy |= ~se._same_surface(zi, pad[vi + 1 + dv, ui + 1 + du], se.REL_TOL)
+    np.testing.assert_array_equal(edge, edge_numpy)
+    want = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, edge, 3,
+                                    se.REL_TOL, OFFSET_US, quantile)
     every, joined = np.empty(49), np.empty(49)
     got = np.array([kernels._surface_excess(
         line, depth, tmap, g.phase_even_us, g.phase_odd_us, g.line_start_us, OFFSET_US,
-        int(a), int(b), int(k), 3, float(z), se.REL_TOL, quantile, se.SURFACE_JOIN_MIN,
-        float(g.ray_a[a, b]), float(g.ray_b[a, b]), g.line_centre, g.line_focal,
-        g.coef_alpha, g.coef_beta, every, joined)
-        for a, b, k, z in zip(vi, ui, new, zi)])
+        int(a), int(b), int(k), bool(e), 3, float(z), se.REL_TOL, quantile,
+        se.SURFACE_JOIN_MIN, float(g.ray_a[a, b]), float(g.ray_b[a, b]), g.line_centre,
+        g.line_focal, g.coef_alpha, g.coef_beta, every, joined)
+        for a, b, k, e, z in zip(vi, ui, new, edge, zi)])
     assert np.isfinite(want).sum() > 0.9 * want.size
     np.testing.assert_array_equal(got, want)
     # both rules occur: some pixels differ from the whole window's quantile
-    whole = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi,
-                                     np.full(vi.size, 10 ** 6), 3, se.REL_TOL, OFFSET_US,
+    whole = se._surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new,
+                                     np.zeros(vi.size, bool), 3, se.REL_TOL, OFFSET_US,
                                      quantile)
     assert 0 < np.count_nonzero(whole != want) < want.size
 

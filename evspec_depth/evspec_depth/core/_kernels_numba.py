@@ -1985,35 +1985,40 @@ def envelope_lines(line, depth, tmap, radius, quantile, threshold, rel_tol, min_
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
-def _edge_suspect(line, depth, v, u, li, zi, threshold, rel_tol, a, b, line_centre,
-                  line_focal, alpha, beta):
-    """Tell whether pixel ``(v, u)`` is an edge suspect (the edge screen).
+def _is_edge(line, depth, v, u, zi, rel_tol):
+    """Tell whether pixel ``(v, u)`` of depth ``zi`` lies on its surface's edge.
 
     An 8-neighbour outside the image, without a line or off the surface of ``zi``
-    (:func:`_same_surface`) makes it an edge; then it is a suspect where a same-surface
-    8-neighbour's depth shows it more than ``threshold`` lines below ``li``. The first
-    loop decides the edge by multiplications where a neighbour lies within
-    ``zi·(1 ± rel_tol/2)`` (surely the same surface) and by the exact test elsewhere.
+    (:func:`_same_surface`) makes it one; decided by multiplications where a neighbour
+    lies within ``zi·(1 ± rel_tol/2)`` (surely the same surface), by the exact test
+    elsewhere. The edge of the edge screen and of the surface gate's joined neighbours.
     """
     height, width = line.shape
     low = zi * (1.0 - 0.5 * rel_tol)
     high = zi * (1.0 + 0.5 * rel_tol)
-    edge = False
     for y in range(v - 1, v + 2):
         for x in range(u - 1, u + 2):
             if y == v and x == u:
                 continue
             if y < 0 or y >= height or x < 0 or x >= width or line[y, x] < 0:
-                edge = True
-                break
+                return True
             zj = np.float64(depth[y, x])
             if not (low <= zj <= high) and not _same_surface(zi, zj, rel_tol):
-                edge = True
-                break
-        if edge:
-            break
-    if not edge:
+                return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _edge_suspect(line, depth, v, u, li, zi, threshold, rel_tol, a, b, line_centre,
+                  line_focal, alpha, beta):
+    """Tell whether pixel ``(v, u)`` is an edge suspect (the edge screen).
+
+    On its surface's edge (:func:`_is_edge`) and shown by a same-surface 8-neighbour's
+    depth more than ``threshold`` lines below ``li``.
+    """
+    if not _is_edge(line, depth, v, u, zi, rel_tol):
         return False
+    height, width = line.shape
     for y in range(max(v - 1, 0), min(v + 2, height)):
         for x in range(max(u - 1, 0), min(u + 2, width)):
             if (y == v and x == u) or line[y, x] < 0:
@@ -2028,42 +2033,37 @@ def _edge_suspect(line, depth, v, u, li, zi, threshold, rel_tol, a, b, line_cent
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _surface_excess(line, depth, tmap, phase_even, phase_odd, line_start, law_offset, v, u,
-                    new, radius, zi, rel_tol, quantile, join_min, a, b, line_centre,
+                    new, edge, radius, zi, rel_tol, quantile, join_min, a, b, line_centre,
                     line_focal, alpha, beta, every, joined):
     """Return the surface gate's facing latency excess [µs] of pixel ``(v, u)`` (−inf: none).
 
     The ``quantile``-th (rank ``floor(q · (n − 1))``) of ``t_j − pass(ℓ_j) − a`` over the
     ``radius`` window's other pixels with a line and a depth on the same surface as
-    ``zi`` (:func:`_same_surface`); for an edge pixel (an 8-neighbour inside the image
-    without a line on that surface) with at least ``join_min`` of them at or below its
-    new line ``new`` (the rounded line it would see at their depth), over those only.
-    ``every``, ``joined`` (≥ window,) float64 scratch. As
-    ``surface_envelope._surface_excess_numpy``.
+    ``zi`` (:func:`_same_surface`); for an ``edge`` pixel (:func:`_is_edge`) with at least
+    ``join_min`` of them at or below its new line ``new`` (the rounded line it would see
+    at their depth), over those only. ``every``, ``joined`` (≥ window,) float64 scratch.
+    As ``surface_envelope._surface_excess_numpy``.
     """
     height, width = line.shape
     n = 0
     m = 0
-    edge = False
     for y in range(max(v - radius, 0), min(v + radius + 1, height)):
         for x in range(max(u - radius, 0), min(u + radius + 1, width)):
-            if y == v and x == u:
-                continue
             kj = line[y, x]
+            if (y == v and x == u) or kj < 0:
+                continue
             zj = np.float64(depth[y, x])
-            ok = kj >= 0 and _same_surface(zi, zj, rel_tol)
-            if not ok:
-                if abs(y - v) <= 1 and abs(x - u) <= 1:
-                    edge = True
+            if not _same_surface(zi, zj, rel_tol):
                 continue
             pj = phase_odd[y, x] if kj % 2 else phase_even[y, x]
             e = np.float64(tmap[y, x]) - (line_start[kj] + pj) - law_offset
             every[n] = e
             n += 1
-            if np.floor(_line_at_depth(zj, a, b, line_centre, line_focal, alpha, beta)
-                        + 0.5) <= new:
+            if edge and np.floor(_line_at_depth(zj, a, b, line_centre, line_focal, alpha,
+                                                beta) + 0.5) <= new:
                 joined[m] = e
                 m += 1
-    if edge and m >= join_min:
+    if m >= join_min:       # (m is 0 off an edge)
         return _kth_smallest(joined, m, int(math.floor(quantile * (m - 1))))
     if n == 0:
         return -np.inf
@@ -2300,9 +2300,9 @@ def envelope_lines_rows(line, depth, tmap, radius, quantile, threshold, rel_tol,
             if not excess_new * cos_min <= excess_now:
                 if not surface or not excess_new * cos_min <= _surface_excess(
                         line, depth, tmap, phase_even, phase_odd, line_start, law_offset,
-                        v, u, new, radius, zi, rel_tol, surface_quantile, surface_join_min,
-                        a, b, line_centre, line_focal, alpha, beta, surface_buf,
-                        surface_joined):
+                        v, u, new, _is_edge(line, depth, v, u, zi, rel_tol), radius, zi,
+                        rel_tol, surface_quantile, surface_join_min, a, b, line_centre,
+                        line_focal, alpha, beta, surface_buf, surface_joined):
                     continue
             if near and excess_new * near_cos_min > excess_now:
                 # the law allows the move for the far rule only: is the pixel that far

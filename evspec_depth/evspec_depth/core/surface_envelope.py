@@ -134,21 +134,20 @@ def _pass_time_numpy(g, line, sel):
     return g.line_start_us[k] + phase.astype(np.float64)
 
 
-def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, radius, rel_tol,
+def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, edge, radius, rel_tol,
                           law_offset, quantile):
     """Return the surface gate's facing latency excess of pixels ``(vi, ui)`` (−inf: none).
 
     The ``quantile``-th (rank ``floor(q · (n − 1))``) of ``t_j − pass(ℓ_j) − a`` over the
     window's other pixels with a line and a depth on the same surface as ``zi``; for an
-    edge pixel (an 8-neighbour inside the image without a line on that surface) with at
-    least :data:`SURFACE_JOIN_MIN` of them at or below its new line ``new`` (the line it
-    would see at their depth, rounded), over those only (module doc).
+    ``edge`` pixel (an 8-neighbour outside the image, without a line or off its surface)
+    with at least :data:`SURFACE_JOIN_MIN` of them at or below its new line ``new`` (the
+    line it would see at their depth, rounded), over those only (module doc).
     """
     height, width = line.shape
     cells = (2 * radius + 1) ** 2 - 1
     every = np.full((vi.size, cells), np.nan)
     joined = np.full((vi.size, cells), np.nan)
-    edge = np.zeros(vi.size, bool)
     n = 0
     for dv in range(-radius, radius + 1):
         for du in range(-radius, radius + 1):
@@ -161,17 +160,15 @@ def _surface_excess_numpy(line, depth, tmap, g, vi, ui, zi, new, radius, rel_tol
             k = line[y, x].astype(np.int64)
             zj = depth[y, x].astype(np.float64)
             ok = (k >= 0) & _same_surface(zi[inside], zj, rel_tol)
-            if abs(dv) <= 1 and abs(du) <= 1:
-                edge[rows] |= ~ok
             excess = tmap[y, x].astype(np.float64) - _pass_time_numpy(
                 g, np.where(ok, k, 0), (y, x)) - law_offset
             every[rows, n] = np.where(ok, excess, np.nan)
             with np.errstate(invalid='ignore'):
                 below = np.floor(line_at_depth(g, zj, (vi[inside], ui[inside])) + 0.5) \
                     <= new[inside]
-            joined[rows, n] = np.where(ok & below, excess, np.nan)
+            joined[rows, n] = np.where(ok & below & edge[inside], excess, np.nan)
             n += 1
-    use_joined = edge & (np.count_nonzero(~np.isnan(joined), axis=1) >= SURFACE_JOIN_MIN)
+    use_joined = np.count_nonzero(~np.isnan(joined), axis=1) >= SURFACE_JOIN_MIN
     values = np.where(use_joined[:, None], joined, every)
     values.sort(axis=1)                     # NaN last
     count = np.count_nonzero(~np.isnan(values), axis=1)
@@ -220,7 +217,7 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     if edge_screen >= 0:
         suspect |= edge & edge_below
     vi, ui, zi, li, near = vi[suspect], ui[suspect], zi[suspect], li[suspect], near[suspect]
-    threshold = threshold[suspect]
+    threshold, edge = threshold[suspect], edge[suspect]
     out = line.copy()
     if not vi.size:
         return out, 0
@@ -240,6 +237,7 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     ref = cands[np.arange(vi.size), k]
     fix = (count >= min_count) & (li - ref > threshold)
     vi, ui, zi, li, ref, near = vi[fix], ui[fix], zi[fix], li[fix], ref[fix], near[fix]
+    edge = edge[fix]
     new = np.clip(np.floor(ref + 0.5), 0, g.lines - 1).astype(np.int64)
     t = tmap[vi, ui].astype(np.float64)
     excess_now = t - _pass_time_numpy(g, li, (vi, ui)) - law_offset
@@ -247,7 +245,7 @@ def _envelope_pass_numpy(line, depth, tmap, g, radius, quantile, threshold, rel_
     facing = excess_now
     if surface_quantile >= 0:
         facing = np.maximum(excess_now, _surface_excess_numpy(
-            line, depth, tmap, g, vi, ui, zi, new, radius, rel_tol, law_offset,
+            line, depth, tmap, g, vi, ui, zi, new, edge, radius, rel_tol, law_offset,
             surface_quantile))
     allowed = (excess_now > 0) & (excess_new * cos_min <= facing) & (
         ~near | (li - ref > far) | (excess_new * near_cos_min <= excess_now))
