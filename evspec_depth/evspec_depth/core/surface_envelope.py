@@ -275,14 +275,9 @@ def line_depth_monotonicity(geometry):
     return out
 
 
-def _surface_q(surface_quantile):
-    """Return the kernels' surface-gate quantile: a float, negative for off (None)."""
-    return -1.0 if surface_quantile is None else float(surface_quantile)
-
-
-def _screen(edge_screen):
-    """Return the kernels' edge-screen threshold: a float, negative for off (None)."""
-    return -1.0 if edge_screen is None else float(edge_screen)
+def _kernel_value(value):
+    """Return an optional rule's value as the kernels take it: a float, -1 for off (None)."""
+    return -1.0 if value is None else float(value)
 
 
 def gate_cos_min(surface_quantile, cos_min=COS_MIN):
@@ -292,7 +287,7 @@ def gate_cos_min(surface_quantile, cos_min=COS_MIN):
     surface gate a neighbour's latency may still allow it, so only a non-positive excess
     (which no gate passes) is flagged: ``cos_min`` 0.
     """
-    return 0.0 if _surface_q(surface_quantile) >= 0 else float(cos_min)
+    return 0.0 if _kernel_value(surface_quantile) >= 0 else float(cos_min)
 
 
 def warm_up_kernels(geometry):
@@ -337,8 +332,8 @@ def envelope_pass_rows(line, depth, tmap, geometry, law_offset_us, monotone, gat
         int(min_count), int(g.lines), g.ray_a, g.ray_b, g.line_centre, g.line_focal,
         g.coef_alpha, g.coef_beta, g.phase_even_us, g.phase_odd_us, g.line_start_us,
         float(law_offset_us), float(cos_min), float(near_threshold), float(near_cos_min),
-        near_mask if near_mask is not None else _NO_GATE, _surface_q(surface_quantile),
-        int(SURFACE_JOIN_MIN), _screen(edge_screen), int(monotone), gate, moves, suspects,
+        near_mask if near_mask is not None else _NO_GATE, _kernel_value(surface_quantile),
+        int(SURFACE_JOIN_MIN), _kernel_value(edge_screen), int(monotone), gate, moves, suspects,
         bool(later_pass), int(row_from),
         line.shape[0] if row_to is None else int(row_to), int(first_move)))
 
@@ -410,8 +405,8 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                                                 float(rel_tol), int(min_count),
                                                 float(law_offset_us), float(cos_min),
                                                 float(near_threshold), float(near_cos_min),
-                                                near_mask, _surface_q(surface_quantile),
-                                                _screen(edge_screen))
+                                                near_mask, _kernel_value(surface_quantile),
+                                                _kernel_value(edge_screen))
             if not changed:
                 break
             v, u = np.nonzero(new != line)
