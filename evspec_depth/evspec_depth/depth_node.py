@@ -52,7 +52,8 @@ except ImportError:  # pragma: no cover - depends on the installation
     EcosystemEventPacket = None
 
 LIVE_PARAMETERS = ('time_statistic', 'min_depth_m', 'max_depth_m', 'refine',
-                   'refine_half_window', 'outlier_filter', 'min_support', 'per_pixel_latency',
+                   'refine_half_window', 'refine_lateral_px', 'refine_lateral_lines',
+                   'outlier_filter', 'min_support', 'per_pixel_latency',
                    'layer_split', 'layer_surfaces', 'layer_extend', 'envelope',
                    'envelope_radius_px', 'envelope_near', 'envelope_surface_gate',
                    'envelope_edge_screen', 'envelope_passes', 'latency_block_px',
@@ -207,6 +208,14 @@ class DepthNode(Node):
             'refine_half_window': declare_int(self, 'refine_half_window',
                                               d.refine_half_window, 1, 50,
                                               'rows each side in the sub-line fit [px]'),
+            'refine_lateral_px': declare_int(self, 'refine_lateral_px', d.refine_lateral_px,
+                                             0, 10, 'columns each side whose sub-line fits '
+                                             'on the same surface are averaged (0 = off) '
+                                             '[px]'),
+            'refine_lateral_lines': declare_float(self, 'refine_lateral_lines',
+                                                  d.refine_lateral_lines, 0.1, 10.0,
+                                                  'row neighbours within this many lines '
+                                                  'are averaged [lines]'),
             'outlier_filter': declare_bool(self, 'outlier_filter', d.outlier_filter,
                                            'drop pixels with too few agreeing neighbours'),
             'min_support': declare_int(self, 'min_support', d.min_support, 0, 8,

@@ -926,6 +926,90 @@ def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
 
 
 @_jit
+def lateral_refine(line, depth, half, tolerance, analytic, line_centre, line_focal, alpha,
+                   beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
+                   min_depth, max_depth):
+    """Mean of each pixel's line and its row neighbours' on its surface; depth again.
+
+    The neighbours within ``half`` columns whose line is within ``tolerance`` of the
+    pixel's ``ℓ``: ``ℓ + Σ (ℓ_j − ℓ) / (n + 1)`` in float32, the differences summed from
+    the leftmost column to the rightmost; the depth of the mean as the finish
+    triangulates (float32 when analytic). ``line`` / ``depth`` (H, W) float32, NaN =
+    none, changed in place (each row reads its lines before the pass). The row buffers
+    are local: LLVM vectorises the loops only over arrays it knows apart. Returns the
+    pixels whose new depth leaves ``[min_depth, max_depth]`` (dropped). Numpy twin:
+    :func:`..lines.lateral_refine`.
+    """
+    height, width = line.shape
+    nan32 = np.float32(np.nan)
+    zero32 = np.float32(0.0)
+    one32 = np.float32(1.0)
+    tol = np.float32(tolerance)
+    inv_focal = 1.0 / line_focal
+    lines_max = plane_offset.size - 1
+    centre32 = np.float32(line_centre)
+    inv_focal32 = np.float32(inv_focal)
+    alpha32 = np.float32(alpha)
+    beta32 = np.float32(beta)
+    min_d32 = _float32_at_least(min_depth)
+    max_d32 = _float32_at_most(max_depth)
+    padded = np.full(width + 2 * half, nan32)
+    total = np.empty(width, np.float32)
+    count = np.empty(width, np.float32)
+    mean = np.empty(width, np.float32)
+    centre = padded[half:half + width]
+    dropped = 0
+    for v in range(height):
+        row = line[v]
+        for u in range(width):
+            k = row[u]
+            centre[u] = k
+            total[u] = zero32
+            count[u] = one32 if k == k else zero32
+        for du in range(-half, half + 1):
+            if du == 0:
+                continue
+            # a view per offset: indices from 0 up, so no negative-index wraparound
+            # select blocks the vector loop
+            side = padded[half + du:half + du + width]
+            for u in range(width):
+                d = side[u] - centre[u]
+                near = abs(d) <= tol
+                total[u] += d if near else zero32
+                count[u] += one32 if near else zero32
+        for u in range(width):
+            mean[u] = centre[u] + total[u] / count[u]
+        row_dropped = 0
+        if analytic:
+            depth_row = depth[v]
+            ray_a_row = ray_a[v]
+            ray_b_row = ray_b[v]
+            for u in range(width):
+                ln = mean[u]
+                has = ln == ln
+                z = _depth_of_line(ln, ray_a_row[u], ray_b_row[u], centre32, inv_focal32,
+                                   alpha32, beta32)
+                keep = has & (z >= min_d32) & (z <= max_d32)
+                row_dropped += np.int32(has & ~keep)
+                row[u] = ln if keep else nan32
+                depth_row[u] = z if keep else nan32
+        else:
+            for u in range(width):
+                ln = mean[u]
+                if not ln == ln:
+                    continue
+                z = _triangulate_line(np.float64(ln), v, u, False, line_centre, inv_focal,
+                                      alpha, beta, ray_a, ray_b, ray_x, ray_y,
+                                      plane_normal, plane_offset, steps, lines_max)
+                keep = z >= min_depth and z <= max_depth
+                row_dropped += 0 if keep else 1
+                line[v, u] = ln if keep else nan32
+                depth[v, u] = np.float32(z) if keep else nan32
+        dropped += row_dropped
+    return dropped
+
+
+@_jit
 def finalize(line_int, fit, support, min_support, analytic, line_centre, line_focal, alpha,
              beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
              min_depth, max_depth, out_line, out_depth):

@@ -11,6 +11,11 @@
   ``jump`` lines) recovers the fractional line to a few hundredths of a line. A second fit
   without the pixels more than ``reject`` lines off corrects isolated off-by-one decodes
   (close passes at the ends of a bidirectional line).
+- :func:`lateral_refine`: the fit across the column, after it. Along a row the light
+  planes' lines barely move (< 0.03 lines per column on a frontal surface), so the
+  column fits of the same surface within ±``half_px`` columns in the pixel's row measure
+  the same line with independent rounding and timing errors: their mean (those within
+  ``tolerance_lines`` of the pixel's own) is the pixel's line.
 - :func:`enforce_latency_floor`: a pixel whose implied latency at its line lies below
   the latency floor takes the line before (the decode's latency was too short by more
   than half a line period).
@@ -23,6 +28,7 @@
 
 import numpy as np
 
+from . import geometry as geo
 from .backend import numba_kernels, resolve_backend
 
 
@@ -331,6 +337,47 @@ def line_row_slope(geometry, depth_m=1.0):
     line = line_at_depth(geometry, np.full(geometry.shape, float(depth_m)))
     slope = np.gradient(line, axis=0)
     return np.ascontiguousarray(np.nan_to_num(slope, nan=0.0), np.float32)
+
+
+def lateral_refine(line, depth, geometry, half_px, tolerance_lines, min_depth_m,
+                   max_depth_m, backend=None):
+    """Average each pixel's fractional line over its row's neighbours on its surface.
+
+    The neighbours ``u − half_px … u + half_px`` in the pixel's row whose line is within
+    ``tolerance_lines`` of the pixel's own ``ℓ``: ``ℓ + Σ (ℓ_j − ℓ) / (n + 1)`` in
+    float32, the differences summed from the leftmost column to the rightmost (bit for
+    bit the numba kernel's mean); the depth is triangulated again from the mean.
+    ``line`` / ``depth`` (H, W) float32 [lines, m], NaN = none, changed in place; every
+    pixel reads the lines before the pass. A pixel whose new depth leaves
+    ``[min_depth_m, max_depth_m]`` is dropped (NaN). Returns the pixels dropped.
+    """
+    if resolve_backend(backend) == 'numba':
+        g = geometry
+        return int(numba_kernels().lateral_refine(
+            line, depth, int(half_px), float(tolerance_lines), bool(g.analytic),
+            g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a, g.ray_b,
+            g.ray_x, g.ray_y, g.plane_normal, g.plane_offset, g.plane_table_steps,
+            float(min_depth_m), float(max_depth_m)))
+    width = line.shape[1]
+    tol = np.float32(tolerance_lines)
+    padded = np.pad(line, ((0, 0), (half_px, half_px)), constant_values=np.nan)
+    have = np.isfinite(line)
+    total = np.zeros(line.shape, np.float32)
+    count = have.astype(np.float32)
+    with np.errstate(invalid='ignore'):
+        for du in range(-half_px, half_px + 1):
+            if du:
+                diff = padded[:, half_px + du:half_px + du + width] - line
+                near = np.abs(diff) <= tol
+                total += np.where(near, diff, np.float32(0.0))
+                count += near
+        mean = np.where(have, line + total / count, np.nan).astype(np.float32)
+    z = geo.depth_from_line(geometry, mean)
+    with np.errstate(invalid='ignore'):
+        keep = have & (z >= min_depth_m) & (z <= max_depth_m)
+    line[:] = np.where(keep, mean, np.nan)
+    depth[:] = np.where(keep, z, np.nan)
+    return int(np.count_nonzero(have & ~keep))
 
 
 def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,

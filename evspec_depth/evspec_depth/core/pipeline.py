@@ -68,7 +68,9 @@ class DepthConfig:
     ``latency_tolerance_us``: the latency floor rule; ``pixel_floor`` (+
     ``pixel_floor_tolerance_us``): the same floor per pixel after the decode and the layer
     split (:func:`.lines.enforce_latency_floor`); ``refine`` (+ ``refine_half_window``
-    rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit;
+    rows, ``refine_jump_lines``, ``refine_reject_lines``): sub-line fit, then (with
+    ``refine_lateral_px`` > 0) averaged over ±``refine_lateral_px`` columns of its row
+    within ``refine_lateral_lines`` (:func:`.lines.lateral_refine`);
     ``outlier_filter`` + ``min_support``: neighbours a pixel needs, within
     ``refine_jump_lines`` integer lines and then (``surface_support_lines`` > 0) within that
     many lines' worth of depth (:func:`.lines.surface_support_filter`); ``min_depth_m`` /
@@ -98,6 +100,8 @@ class DepthConfig:
     refine_half_window: int = 5
     refine_jump_lines: int = 3
     refine_reject_lines: float = 0.75
+    refine_lateral_px: int = 3
+    refine_lateral_lines: float = 1.5
     outlier_filter: bool = True
     min_support: int = 1
     surface_support_lines: float = 1.0
@@ -115,7 +119,8 @@ class DepthConfig:
             'reflectance_max': (1e-3, 10.0), 'latency_tolerance_us': (0.0, 100.0),
             'pixel_floor_tolerance_us': (0.0, 100.0),
             'refine_half_window': (1, 50), 'refine_jump_lines': (1, 50),
-            'refine_reject_lines': (0.1, 10.0), 'min_support': (0, 8),
+            'refine_reject_lines': (0.1, 10.0), 'refine_lateral_px': (0, 10),
+            'refine_lateral_lines': (0.1, 10.0), 'min_support': (0, 8),
             'surface_support_lines': (0.0, 10.0),
             'min_depth_m': (0.01, 100.0), 'max_depth_m': (0.02, 1000.0),
         }
@@ -157,8 +162,8 @@ class DepthResult:
     map [µs since the origin]; ``latency_us`` float32 latency field [µs] (of
     ``latency_field``, upsampled on first use); ``stats``: pixel
     counts (``pixels_with_events``, ``decoded``, ``refined``, ``rejected_support``,
-    ``rejected_surface``,
-    ``valid``) and ``ms``: per-stage timings [ms] (``decode_early``: the time the rows
+    ``rejected_surface``, ``rejected_lateral`` (moved out of the depth range by the row
+    mean), ``valid``) and ``ms``: per-stage timings [ms] (``decode_early``: the time the rows
     decoded while the scan arrived took then, not part of ``depth``); ``early_rows``: how
     many of those rows the close kept; ``early_refined_rows``: how many rows the sub-line
     fit, support filter and triangulation had finished while the scan arrived, which the
@@ -694,6 +699,14 @@ class DepthEstimator:
                                                     self.backend)
             valid -= off_surface
         ms['finalize'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
+        lateral_dropped = 0
+        if c.refine and c.refine_lateral_px > 0:
+            lateral_dropped = ln.lateral_refine(line, depth, g, c.refine_lateral_px,
+                                                c.refine_lateral_lines, c.min_depth_m,
+                                                c.max_depth_m, self.backend)
+            valid -= lateral_dropped
+        ms['lateral'] = 1e3 * (time.perf_counter() - t)
         ms['depth'] = sum(ms.values())
         if early is not None:
             ms['decode_early'] = early.ms
@@ -702,6 +715,7 @@ class DepthEstimator:
         stats = {'pixels_with_events': int(pixels_with_events),
                  'decoded': int(decoded),
                  'rejected_support': int(rejected), 'rejected_surface': int(off_surface),
+                 'rejected_lateral': int(lateral_dropped),
                  'layer_blocks': int(layer_blocks),
                  'layer_relabelled': int(relabelled), 'envelope_moved': int(moved),
                  'floor_moved': int(floor_moved),

@@ -39,6 +39,14 @@ def add_depth_options(parser):
     parser.add_argument('--statistic', default='first', choices=TIME_STATISTICS,
                         help='per-pixel scan time from its ON events (default first)')
     parser.add_argument('--no-refine', action='store_true', help='integer lines only')
+    lateral = DepthConfig.refine_lateral_px
+    parser.add_argument('--refine-lateral-px', type=int, default=lateral,
+                        help='average the sub-line fit over this many columns either side '
+                             f'on the pixel\'s surface (0 = off; default {lateral})')
+    lateral_lines = DepthConfig.refine_lateral_lines
+    parser.add_argument('--refine-lateral-lines', type=float, default=lateral_lines,
+                        help='row neighbours within this many lines are averaged '
+                             f'(default {lateral_lines})')
     parser.add_argument('--no-outlier-filter', action='store_true',
                         help='keep pixels no neighbour agrees with')
     parser.add_argument('--no-envelope', action='store_true',
@@ -89,6 +97,10 @@ def depth_config(args, **overrides):
     """Build the DepthConfig of the shared options."""
     from evspec_depth.core.pipeline import DepthConfig
     values = dict(time_statistic=args.statistic, refine=not args.no_refine,
+                  refine_lateral_px=getattr(args, 'refine_lateral_px',
+                                            DepthConfig.refine_lateral_px),
+                  refine_lateral_lines=getattr(args, 'refine_lateral_lines',
+                                               DepthConfig.refine_lateral_lines),
                   outlier_filter=not args.no_outlier_filter,
                   envelope=not getattr(args, 'no_envelope', False),
                   envelope_radius_px=getattr(args, 'envelope_radius_px',
