@@ -335,7 +335,10 @@ class DepthNode(Node):
         return node, config
 
     def _candidate_config(self, parameters):
-        current = self.stream.estimator.config
+        # on top of a change still waiting for the next scan: rclpy sets a list of
+        # parameters one by one, and each change must keep the ones before it
+        pending = self._pending_config
+        current = pending if pending is not None else self.stream.estimator.config
         changes = {p.name: p.value for p in parameters if p.name in LIVE_PARAMETERS}
         return current.with_changes(**changes) if changes else current
 

@@ -136,6 +136,17 @@ def test_a_bad_parameter_is_refused_with_its_range(ros):
     assert depth.stream.estimator.config.envelope
     result = depth.set_parameters([Parameter('envelope', value=False)])[0]
     assert result.successful and depth._pending_config.envelope is False
+    # the fit across the row: a live parameter with its range
+    assert depth.get_parameter('refine_lateral_px').value == 3
+    result = depth.set_parameters([Parameter('refine_lateral_px', value=11)])[0]
+    assert not result.successful and 'refine_lateral_px' in result.reason
+    result = depth.set_parameters([Parameter('refine_lateral_px', value=0),
+                                   Parameter('refine_lateral_lines', value=1.0)])
+    assert all(r.successful for r in result)
+    assert depth._pending_config.refine_lateral_px == 0
+    assert depth._pending_config.refine_lateral_lines == 1.0
+    # every change waiting for the next scan is kept (rclpy sets a list one by one)
+    assert depth._pending_config.envelope is False
     import pytest
     with pytest.raises(ValueError, match='min_depth_m'):
         DepthNode(context=ros.context, parameter_overrides=[

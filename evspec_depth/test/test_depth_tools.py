@@ -75,6 +75,10 @@ def test_tool_flags_switch_the_envelope_and_the_layer_split_off():
     assert default.envelope_edge_screen and gate_off.envelope_edge_screen
     assert not depth_config(parser.parse_args(['--no-envelope-edge-screen'])).envelope_edge_screen
     assert default.envelope_passes == 2
+    assert (default.refine_lateral_px, default.refine_lateral_lines) == (3, 1.5)
+    lateral = depth_config(parser.parse_args(['--refine-lateral-px', '0',
+                                              '--refine-lateral-lines', '2.0']))
+    assert (lateral.refine_lateral_px, lateral.refine_lateral_lines) == (0, 2.0)
     assert depth_config(parser.parse_args(['--envelope-passes', '3'])).envelope_passes == 3
     off = depth_config(parser.parse_args(['--no-envelope', '--no-layer-split']))
     assert not off.envelope and not off.layer_split and off.refine

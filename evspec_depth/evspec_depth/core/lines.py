@@ -11,11 +11,11 @@
   ``jump`` lines) recovers the fractional line to a few hundredths of a line. A second fit
   without the pixels more than ``reject`` lines off corrects isolated off-by-one decodes
   (close passes at the ends of a bidirectional line).
-- :func:`lateral_refine`: the fit across the column, after it. Along a row the light
-  planes' lines barely move (< 0.03 lines per column on a frontal surface), so the
-  column fits of the same surface within ±``half_px`` columns in the pixel's row measure
-  the same line with independent rounding and timing errors: their mean (those within
-  ``tolerance_lines`` of the pixel's own) is the pixel's line.
+- :func:`lateral_refine`: the sub-line fit across the row, after the column fit. Along
+  a row the light planes' lines barely move (< 0.03 lines per column on a frontal
+  surface), so the column fits of the same surface within ±``half_px`` columns in the
+  pixel's row measure the same line with independent rounding and timing errors: their
+  mean (those within ``tolerance_lines`` of the pixel's own) is the pixel's line.
 - :func:`enforce_latency_floor`: a pixel whose implied latency at its line lies below
   the latency floor takes the line before (the decode's latency was too short by more
   than half a line period).
