@@ -123,3 +123,21 @@ def test_the_pipeline_applies_it_after_the_fit_and_counts_what_it_drops(calib, p
             DepthConfig(refine_lateral_px=bad).validated()
     with pytest.raises(DepthConfigError, match='refine_lateral_lines'):
         DepthConfig(refine_lateral_lines=0.0).validated()
+
+
+def test_the_light_plane_table_path_gives_the_closed_forms_result(estimator):
+    g = estimator.geometry
+    table = g.__class__(**{**g.__dict__, 'analytic': False})     # a rig with distortion
+    line, depth, _ = _patch(g, 0.8, slice(100, 200), slice(100, 300), seed=2)
+    results = {}
+    for name, geometry in (('closed', g), ('table', table)):
+        for backend in BACKENDS:
+            arrays = (line.copy(), depth.copy())
+            assert ln.lateral_refine(*arrays, geometry, 3, 1.5, 0.2, 3.0, backend) == 0
+            results[name, backend] = arrays
+    for key, (got_line, got_depth) in results.items():
+        np.testing.assert_array_equal(got_line, results['closed', 'numpy'][0])
+        have = np.isfinite(got_depth)
+        np.testing.assert_array_equal(have, np.isfinite(line))
+        np.testing.assert_allclose(got_depth[have], results['closed', 'numpy'][1][have],
+                                   rtol=1e-5)
