@@ -1,5 +1,7 @@
 """The sub-line fit across the row: each pixel's line averaged with its surface's row."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -127,7 +129,7 @@ def test_the_pipeline_applies_it_after_the_fit_and_counts_what_it_drops(calib, p
 
 def test_the_light_plane_table_path_gives_the_closed_forms_result(estimator):
     g = estimator.geometry
-    table = g.__class__(**{**g.__dict__, 'analytic': False})     # a rig with distortion
+    table = dataclasses.replace(g, analytic=False)      # as a rig with distortion
     line, depth, _ = _patch(g, 0.8, slice(100, 200), slice(100, 300), seed=2)
     results = {}
     for name, geometry in (('closed', g), ('table', table)):
