@@ -1916,6 +1916,9 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             high = max(a, max(b, c))
             column_low[u] = low
             column_high[u] = high
+            # builtin min / max keep or drop a NaN depth by its position, so this extreme
+            # (unlike the NaN-skipping ones below) may miss a neighbour beyond z_thr next
+            # to a NaN; such a column is `column_bad`, which flags the pixel anyway
             column_extreme[u] = high if monotone < 0 else low
             finite = ((a > 0.0) & (a < np.inf) & (b > 0.0) & (b < np.inf)
                       & (c > 0.0) & (c < np.inf))
