@@ -1278,8 +1278,12 @@ def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, r
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _pair_close(a, b, jump):
-    """1 when both integer lines are decoded (≥ 0) and within ``jump``, else 0 (int32)."""
-    d = a - b
+    """1 when both integer lines are decoded (≥ 0) and within ``jump``, else 0 (int32).
+
+    ``jump`` float32: the difference is taken in float32 (exact for lines below 2^24),
+    sixteen AVX-512 lanes where numba's int32 − int32 is an int64 (eight).
+    """
+    d = np.float32(a) - np.float32(b)
     return np.int32((a >= 0) & (b >= 0) & (d <= jump) & (d >= -jump))
 
 
@@ -1295,6 +1299,10 @@ def _row_moments(line, off_mask, j, u, s):
     k = np.int64(line[j, u])
     return w, w * r, w * r * r, w * k, w * r * k
 
+
+CLIPPED_CHUNK = 64
+"""Columns a refine row's scalar loop over clipped windows skips at once when none of
+them has one (the full-window loop flags them)."""
 
 CLIPPED_DENSE_DIVISOR = 8
 """A refine row with more than ``width / CLIPPED_DENSE_DIVISOR`` clipped windows fits them
@@ -1429,7 +1437,11 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
     inv_focal = 1.0 / line_focal
     lines_max = plane_offset.size - 1
     use_support = min_support > 0
+    jump32 = np.float32(jump)
     pair_right = np.zeros(width + 2, np.int32)
+    # a row's pixels whose window is clipped (run ends), listed chunk by chunk: most
+    # chunks of a smooth surface have none and are skipped after one vector OR
+    clipped = np.zeros(width, np.uint8)
     pair_down = pairs[0]
     pair_down_right = pairs[1]
     pair_down_left = pairs[2]
@@ -1468,8 +1480,8 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
                 for u in range(width):
                     k = line[r, u]
                     kp = line[r - 1, u]
-                    d = k - kp
-                    same = (k >= 0) & (kp >= 0) & (d <= jump) & (d >= -jump)
+                    d = np.float32(k) - np.float32(kp)     # (as _pair_close)
+                    same = (k >= 0) & (kp >= 0) & (d <= jump32) & (d >= -jump32)
                     run_row[u] = run_row[u] if same else r
             for u in range(width):
                 run_start[r, u] = run_row[u]
@@ -1493,43 +1505,50 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
                 has = line[v, u] >= 0
                 is_full = has & (s <= v - half) & bottom_ok & (run_start[below, u] == s)
                 fit_row[u] = window_sum[u] * inv_full if is_full else np.nan
-                todo += np.int32(has & ~is_full)
+                need = has & ~is_full
+                clipped[u] = np.uint8(need)
+                todo += np.int32(need)
             # 2. clipped windows (run ends): a row with many (the canopy's short runs) fits
             # them all in straight vector loops, the others one by one
             if todo * CLIPPED_DENSE_DIVISOR > width:
                 _clipped_fits_dense(line, run_start, v, half, below, fit_row, acc_k, acc_jk,
                                     rows_down, rows_up, alive)
                 todo = 0
-            for u in range(width if todo else 0):
-                if line[v, u] < 0 or fit_row[u] == fit_row[u]:
-                    continue
-                s = run_start[v, u]
-                lo = max(v - half, s)
-                if run_start[below, u] == s:
-                    hi = below              # runs are contiguous: every row between too
-                else:
-                    hi = v
-                    while hi + 1 <= below and run_start[hi + 1, u] == s:
-                        hi += 1
-                n = hi - lo + 1
-                if n < 3:
-                    continue
-                # run-relative rows, as the column code (bit for bit the same fit): the
-                # window's Σ k and Σ j·k summed (≤ 2·half + 1 rows), the row sums in
-                # closed form
-                sk = np.int64(0)
-                sjk = np.int64(0)
-                for j in range(lo, hi + 1):
-                    k = np.int64(line[j, u])
-                    sk += k
-                    sjk += np.int64(j) * k
-                a = np.int64(lo - s)
-                b = np.int64(hi - s)
-                nn = np.int64(n)
-                m1 = (a + b) * nn // 2
-                m2 = (b * (b + 1) * (2 * b + 1) - (a - 1) * a * (2 * a - 1)) // 6
-                mjk = sjk - np.int64(s) * sk
-                fit_row[u] = _line_fit_at(nn, m1, m2, sk, mjk, v - s)
+            for c0 in range(0, width if todo else 0, CLIPPED_CHUNK):
+                c1 = min(c0 + CLIPPED_CHUNK, width)
+                any_clipped = np.uint8(0)
+                for u in range(c0, c1):
+                    any_clipped |= clipped[u]
+                for u in range(c0, c1 if any_clipped else c0):
+                    if clipped[u] == 0:
+                        continue
+                    s = run_start[v, u]
+                    lo = max(v - half, s)
+                    if run_start[below, u] == s:
+                        hi = below              # runs are contiguous: every row between too
+                    else:
+                        hi = v
+                        while hi + 1 <= below and run_start[hi + 1, u] == s:
+                            hi += 1
+                    n = hi - lo + 1
+                    if n < 3:
+                        continue
+                    # run-relative rows, as the column code (bit for bit the same fit): the
+                    # window's Σ k and Σ j·k summed (≤ 2·half + 1 rows), the row sums in
+                    # closed form
+                    sk = np.int64(0)
+                    sjk = np.int64(0)
+                    for j in range(lo, hi + 1):
+                        k = np.int64(line[j, u])
+                        sk += k
+                        sjk += np.int64(j) * k
+                    a = np.int64(lo - s)
+                    b = np.int64(hi - s)
+                    nn = np.int64(n)
+                    m1 = (a + b) * nn // 2
+                    m2 = (b * (b + 1) * (2 * b + 1) - (a - 1) * a * (2 * a - 1)) // 6
+                    mjk = sjk - np.int64(s) * sk
+                    fit_row[u] = _line_fit_at(nn, m1, m2, sk, mjk, v - s)
             # 3. pixels far off their fit: their neighbours are refitted without them below
             todo = 0
             for u in range(width):
@@ -1553,16 +1572,16 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
             left_down, left_down_above = pair_down_left[v & 1], pair_down_left[1 - (v & 1)]
             row = line[v]
             for u in range(width - 1):
-                pair_right[u + 1] = _pair_close(row[u], row[u + 1], jump)
+                pair_right[u + 1] = _pair_close(row[u], row[u + 1], jump32)
             pair_right[width] = 0
             if v + 1 < height:
                 row_below = line[v + 1]
                 for u in range(width):
-                    down[u + 1] = _pair_close(row[u], row_below[u], jump)
+                    down[u + 1] = _pair_close(row[u], row_below[u], jump32)
                 for u in range(width - 1):
-                    right_down[u + 1] = _pair_close(row[u], row_below[u + 1], jump)
+                    right_down[u + 1] = _pair_close(row[u], row_below[u + 1], jump32)
                 for u in range(1, width):
-                    left_down[u + 1] = _pair_close(row[u], row_below[u - 1], jump)
+                    left_down[u + 1] = _pair_close(row[u], row_below[u - 1], jump32)
                 right_down[width] = 0
                 left_down[1] = 0
             else:
