@@ -1920,10 +1920,12 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
     ``column_high`` float32, ``column_bad`` uint8 (W,) scratch), also flagged in
     ``edge_out`` (W,) uint8 (the scalar loop tests the edge there only). Here the 3 × 3 maximum
     (monotone < 0; minimum when > 0) of the depth, centre included, is compared with
-    ``z_thr`` computed in float32 (eight AVX2 lanes) with a relative margin of
+    ``z_thr`` computed in float32 (sixteen AVX-512 lanes) with a relative margin of
     ``SCREEN_MARGIN`` (the float32 formula is off by a few 1e-7; the scalar test's own
     margin is 1e-6); the edge columns are always flagged. Straight loops that LLVM
-    vectorises.
+    vectorises; the edge screen's loop is its own (its 3 × 3 extreme is the edge screen's
+    ``column_high`` / ``column_low`` range, not a third pass: 0.92 of the kernel's time on
+    the plane). ``column_extreme`` (W,) float32 scratch, without the edge screen only.
     """
     width = line.shape[1]
     up, row, down = depth[v - 1], depth[v], depth[v + 1]
@@ -1935,10 +1937,6 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             high = max(a, max(b, c))
             column_low[u] = low
             column_high[u] = high
-            # builtin min / max keep or drop a NaN depth by its position, so this extreme
-            # (unlike the NaN-skipping ones below) may miss a neighbour beyond z_thr next
-            # to a NaN; such a column is `column_bad`, which flags the pixel anyway
-            column_extreme[u] = high if monotone < 0 else low
             finite = ((a > 0.0) & (a < np.inf) & (b > 0.0) & (b < np.inf)
                       & (c > 0.0) & (c < np.inf))
             column_bad[u] = np.uint8(((l_up[u] | l_row[u] | l_down[u]) < 0) | ~finite)
@@ -1964,6 +1962,29 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
     low32, high32 = f32(1.0 - SCREEN_MARGIN), f32(1.0 + SCREEN_MARGIN)
     near_lo = f32(1.0 - 0.5 * rel_tol)
     near_hi = f32(1.0 + 0.5 * rel_tol)
+    if edge_screen:
+        for u in range(1, width - 1):
+            lo = min(column_low[u - 1], min(column_low[u], column_low[u + 1]))
+            hi = max(column_high[u - 1], max(column_high[u], column_high[u + 1]))
+            # the 3 × 3 extreme: builtin min / max keep or drop a NaN depth by its
+            # position, so it may miss a neighbour beyond z_thr next to a NaN — but such
+            # a column is `column_bad`, which flags the pixel anyway
+            e = hi if monotone < 0 else lo
+            k = lines[u]
+            zi = row[u]
+            bt = (np.float32(k) - thr32) * inv_focal32
+            z_thr = (alpha32 + beta32 * bt) / (a_row[u] + b_row[u] * bt)
+            usable = (z_thr > 0.0) & (z_thr < np.inf)
+            beyond = (e >= z_thr * low32) if monotone < 0 else (e <= z_thr * high32)
+            bad = column_bad[u - 1] | column_bad[u] | column_bad[u + 1]
+            off = (bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi)
+            edge_out[u] = np.uint8(off)
+            out[u] = np.uint8((k >= 1) & (zi > 0) & (beyond | ~usable | off))
+        edge_out[0] = 1
+        edge_out[width - 1] = 1
+        out[0] = 1
+        out[width - 1] = 1
+        return
     for u in range(1, width - 1):
         left, mid, right = column_extreme[u - 1], column_extreme[u], column_extreme[u + 1]
         if monotone < 0:
@@ -1981,17 +2002,7 @@ def _envelope_row_candidates(line, depth, v, threshold, ray_a, ray_b, line_centr
             beyond = e >= z_thr * low32
         else:
             beyond = e <= z_thr * high32
-        off = False
-        if edge_screen:
-            lo = min(column_low[u - 1], min(column_low[u], column_low[u + 1]))
-            hi = max(column_high[u - 1], max(column_high[u], column_high[u + 1]))
-            bad = column_bad[u - 1] | column_bad[u] | column_bad[u + 1]
-            off = (bad != 0) | (lo < zi * near_lo) | (hi > zi * near_hi)
-            edge_out[u] = np.uint8(off)
-        out[u] = np.uint8((k >= 1) & (zi > 0) & (beyond | ~usable | off))
-    if edge_screen:
-        edge_out[0] = 1
-        edge_out[width - 1] = 1
+        out[u] = np.uint8((k >= 1) & (zi > 0) & (beyond | ~usable))
     out[0] = 1
     out[width - 1] = 1
 
