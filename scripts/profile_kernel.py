@@ -17,7 +17,8 @@ functions (inlined helpers count in their caller) and 64-byte blocks of the obje
 (``--annotate N``: the N hottest with their instructions and sample counts).
 
 Needs ``perf`` and ``kernel.perf_event_paranoid`` ≤ 2 (user-space sampling of one's own
-processes; ``cpu-clock`` is enough, VMs have no PMU); exits 2 with a message otherwise.
+processes; ``cpu-clock`` is enough, VMs have no PMU); exits 2 with a message otherwise,
+3 when ``perf record`` / ``perf script`` fail (their stderr and the child's follow).
 No ROS graph is started. Measured with it: evspec_depth/doc/measurements.md, session 25.
 """
 
@@ -242,10 +243,20 @@ def main(argv=None):
         command = ['perf', 'record', '-q', '-o', str(out / 'perf.data'), '--',
                    sys.executable, __file__, '--child', '--kernel', args.kernel,
                    '--seconds', str(args.seconds), '--out', str(out)]
-        subprocess.run(command, check=True, env=env)
-    ips_text = subprocess.run(['perf', 'script', '-i', str(out / 'perf.data'), '-F', 'ip'],
-                              check=True, capture_output=True, text=True).stdout
-    report(args, out, [int(word, 16) for word in ips_text.split()])
+        recorded = subprocess.run(command, env=env, stderr=subprocess.PIPE, text=True)
+    if recorded.returncode != 0 or not (out / 'calls.txt').exists():
+        # perf itself failing (no permission, a kernel it does not know) is not the
+        # kernel's fault: say so apart from a crash of the child (its traceback follows)
+        print(f'profile_kernel: perf record failed (exit {recorded.returncode}):\n'
+              f'{recorded.stderr[-2000:]}', file=sys.stderr)
+        return 3
+    listing = subprocess.run(['perf', 'script', '-i', str(out / 'perf.data'), '-F', 'ip'],
+                             capture_output=True, text=True)
+    if listing.returncode != 0:
+        print(f'profile_kernel: perf script failed:\n{listing.stderr[-2000:]}',
+              file=sys.stderr)
+        return 3
+    report(args, out, [int(word, 16) for word in listing.stdout.split()])
     return 0
 
 

@@ -43,20 +43,39 @@ def test_without_perf_it_says_why_and_exits_2(monkeypatch, capsys):
     assert 'perf is not installed' in capsys.readouterr().err
 
 
+def _env():
+    return dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(SCRIPT.parents[1] / p) for p in ('evspec_depth', 'evspec_driver')]
+        + [os.environ.get('PYTHONPATH', '')]))
+
+
+@pytest.mark.slow
+def test_a_failing_perf_is_reported_apart_from_the_kernel(tmp_path):
+    fake = tmp_path / 'bin'
+    fake.mkdir()
+    (fake / 'perf').write_text('#!/bin/sh\necho "perf: cannot open events" >&2\nexit 1\n')
+    (fake / 'perf').chmod(0o755)
+    env = _env()
+    env['PATH'] = f'{fake}{os.pathsep}{env["PATH"]}'
+    run = subprocess.run([sys.executable, str(SCRIPT), '--kernel', 'lateral_refine',
+                          '--seconds', '1', '--out', str(tmp_path / 'p')],
+                         capture_output=True, text=True, env=env, timeout=240)
+    assert run.returncode == 3, run.stderr[-2000:]
+    assert 'perf record failed' in run.stderr and 'cannot open events' in run.stderr
+    assert run.stdout == ''
+
+
 @pytest.mark.slow
 def test_a_kernel_profile_names_the_kernel_as_the_hot_function(tmp_path):
     pk = _module()
     problem = pk.perf_problem()
     if problem:
         pytest.skip(problem)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(SCRIPT.parents[1] / p) for p in ('evspec_depth', 'evspec_driver')]
-        + [os.environ.get('PYTHONPATH', '')]))
     run = subprocess.run([sys.executable, str(SCRIPT), '--kernel', 'lateral_refine',
                           '--seconds', '1', '--top', '3', '--out', str(tmp_path / 'p')],
-                         capture_output=True, text=True, env=env, timeout=240)
-    if run.returncode != 0 and 'perf_event_open' in run.stderr:
-        pytest.skip('perf may not sample here: ' + run.stderr.strip()[-200:])
+                         capture_output=True, text=True, env=_env(), timeout=240)
+    if run.returncode == 3 and 'Traceback' not in run.stderr:
+        pytest.skip('perf cannot record here: ' + run.stderr.strip()[-300:])
     assert run.returncode == 0, run.stderr[-2000:]
     payload = json.loads(run.stdout)
     assert payload['kernel'] == 'lateral_refine' and payload['calls'] > 0
