@@ -1440,7 +1440,9 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
     jump32 = np.float32(jump)
     pair_right = np.zeros(width + 2, np.int32)
     # a row's pixels whose window is clipped (run ends), listed chunk by chunk: most
-    # chunks of a smooth surface have none and are skipped after one vector OR
+    # chunks of a smooth surface have none and are skipped after one vector OR (the
+    # flags are derivable — a decoded pixel whose fit is NaN — but OR-ing that test
+    # instead of the stored flags measured 3–8 % slower)
     clipped = np.zeros(width, np.uint8)
     pair_down = pairs[0]
     pair_down_right = pairs[1]
