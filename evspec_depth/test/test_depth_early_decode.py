@@ -51,6 +51,8 @@ def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_sc
     early = partial.early
     assert early is not None and len(early.bands) >= 2
     assert early.rows >= 0.6 * est.geometry.height      # rows past the scan's end wait
+    state = est._buffers()['refine_state']
+    assert 0 < state[4] <= state[3]     # off pixels refitted while it arrived
     result = est.depth_from_partial(partial)
     _assert_same(result, reference)
     assert result.early_rows == early.rows       # nothing changed since: all kept
@@ -58,11 +60,16 @@ def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_sc
     # and the envelope's first pass (all but the last envelope_radius_px)
     assert result.early_refined_rows == early.rows - est.config.refine_half_window
     assert result.early_envelope_rows == early.rows - est.config.envelope_radius_px
+    # and the surface filter + row mean over the rows the refits around the fit's off
+    # pixels (3·half + 1 rows behind it) no longer change, but the last
+    half = est.config.refine_half_window
+    assert result.early_filtered_rows == early.rows - 4 * half - 2 > 0
     assert result.ms['decode_early'] > 0
     monkeypatch.setattr(DepthEstimator, 'refine_while_arriving', False)
     unrefined = est.depth_from_partial(_partial(est, events, origin))
     _assert_same(unrefined, reference)
     assert unrefined.early_refined_rows == 0 and unrefined.early_rows == early.rows
+    assert unrefined.early_filtered_rows == 0
     monkeypatch.setattr(DepthEstimator, 'decode_while_arriving', False)
     off = _partial(est, events, origin)
     assert off.early is None

@@ -143,3 +143,51 @@ def test_the_light_plane_table_path_gives_the_closed_forms_result(estimator):
         np.testing.assert_array_equal(have, np.isfinite(line))
         np.testing.assert_allclose(got_depth[have], results['closed', 'numpy'][1][have],
                                    rtol=1e-5)
+
+
+def test_the_filter_and_the_mean_in_one_row_loop_in_parts_give_the_twins_result(
+        calib, plane_frames):
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable')
+    frames, _ = plane_frames
+    f = frames[1]
+    est = DepthEstimator(calib, DepthConfig(refine_lateral_px=0, surface_support_lines=0))
+    res = est.depth_from_events(f.events, int(f.triggers['t'][0]))
+    g = est.geometry
+    line = res.line.copy()
+    rng = np.random.default_rng(7)      # off-surface pixels for the filter to drop
+    v, u = np.nonzero(np.isfinite(line))
+    pick = rng.choice(v.size, 3000, replace=False)
+    line[v[pick], u[pick]] += rng.choice([-6.0, -1.0, 1.0, 3.0], 3000).astype(np.float32)
+    depth = geo.depth_from_line(g, line)
+    slope = ln.line_row_slope(g)
+    want_line, want_depth = line.copy(), depth.copy()      # the numpy twins in turn
+    want = (ln.surface_support_filter(want_line, want_depth, slope, 1.0, 1, 'numpy'),
+            ln.lateral_refine(want_line, want_depth, g, 3, 1.5, 0.2, 3.0, 'numpy'))
+    assert want[0] > 100 and want[1] >= 0
+    args = (g, slope, 1.0, 1, 3, 1.5, 0.2, 3.0)
+    whole = (line.copy(), depth.copy())
+    assert ln.surface_lateral_rows(*whole, *args) == want
+    np.testing.assert_array_equal(whole[0], want_line)
+    have = np.isfinite(want_depth)
+    np.testing.assert_array_equal(np.isfinite(whole[1]), have)
+    np.testing.assert_allclose(whole[1][have], want_depth[have], rtol=1e-5)
+    # in two parts into other arrays (as while a scan arrives), then the rest in place
+    # copying the rows done: the same pixels and counts
+    height = g.shape[0]
+    out = (np.empty_like(line), np.empty_like(depth))
+    counts = np.zeros((height, 2), np.int32)
+    first = ln.surface_lateral_rows(line, depth, *args, out=out, rows=(0, 150),
+                                    row_counts=counts)
+    second = ln.surface_lateral_rows(line, depth, *args, out=out, rows=(150, 300),
+                                     row_counts=counts)
+    assert counts[:300].sum(axis=0).tolist() == [first[0] + second[0], first[1] + second[1]]
+    kept = np.zeros(height, np.uint8)
+    kept[:300] = 1
+    rest = (line.copy(), depth.copy())
+    assert ln.surface_lateral_rows(*rest, *args, kept=(kept, *out), row_counts=counts) == want
+    np.testing.assert_array_equal(rest[0], whole[0])
+    np.testing.assert_array_equal(rest[1], whole[1])
+    with pytest.raises(ValueError, match='row 0'):
+        ln.surface_lateral_rows(line, depth, *args, rows=(10, 20))

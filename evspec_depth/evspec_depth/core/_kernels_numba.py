@@ -855,95 +855,42 @@ def support_count(line, jump, out):
 
 
 @_jit
-def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support, rows):
-    """Drop pixels with fewer than ``min_support`` 8-neighbours on their own surface.
+def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, surface_tol,
+                         min_support, half, tolerance, analytic, line_centre, line_focal,
+                         alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
+                         steps, min_depth, max_depth, row_from, row_to, kept, kept_line,
+                         kept_depth, row_counts):
+    """Run the surface-support filter, then the row mean, over rows ``[row_from, row_to)``.
 
-    A neighbour ``dv`` rows below counts when its line is within ``tolerance_lines`` of
-    ``ℓ + dv · row_slope`` (the line it would show at the pixel's depth, to first order;
-    ``row_slope`` (H, W) float32 [lines per row], the column step is < 0.03 lines and
-    left out). ``line`` / ``depth`` (H, W) float32, NaN = none, filtered in place (every
-    pixel tested on the unfiltered lines); ``rows`` (3, W + 2) float32 scratch: three
-    unfiltered rows of lines in a ring, ``inf`` for none and in the pads (so a missing
-    neighbour is infinitely far: with one neighbour needed, the nearest of the eight
-    decides — min and compare, vectorised). Returns the pixels dropped. Numpy twin:
-    :func:`..lines.surface_support_filter`.
+    Per row ``v``: (1, when ``min_support`` > 0) drop pixels with fewer than
+    ``min_support`` 8-neighbours on their own surface — a neighbour ``dv`` rows below
+    counts when its line is within ``surface_tol`` of ``ℓ + dv · row_slope`` (the line it
+    would show at the pixel's depth, to first order; ``row_slope`` (H, W) float32 [lines
+    per row], the column step is < 0.03 lines and left out), every pixel tested on the
+    unfiltered lines; (2, when ``half`` > 0) the mean of each kept pixel's line and its
+    row neighbours' within ``half`` columns and ``tolerance`` lines, ``ℓ + Σ (ℓ_j − ℓ) /
+    (n + 1)`` in float32, the differences summed from the leftmost column to the
+    rightmost, and its depth as the finish triangulates (float32 when analytic); a pixel
+    whose new depth leaves ``[min_depth, max_depth]`` is dropped.
+
+    ``src_*`` (H, W) float32 [lines, m], NaN = none: the finish's output; ``dst_*``: where
+    the rows go — the same arrays (in place; then ``row_from`` must be 0: a row is
+    written once the rows below it are read) or others. ``kept`` (H,) uint8 (or empty):
+    rows copied from ``kept_line`` / ``kept_depth`` instead (done before, on the same
+    source rows), their counts read from ``row_counts``; ``row_counts`` (H, 2) int32 (or
+    empty): each row's (filtered, dropped by the mean). Three unfiltered rows of lines
+    ride in a ring, ``inf`` for none and in the pads (a missing neighbour is infinitely
+    far: with one neighbour needed the nearest of the eight decides — min and compare,
+    vectorised); the mean's row buffers are local (LLVM vectorises the loops only over
+    arrays it knows apart). Returns ``(filtered, dropped)`` over the rows. Numpy twins:
+    :func:`..lines.surface_support_filter`, :func:`..lines.lateral_refine`.
     """
-    height, width = line.shape
+    height, width = src_line.shape
     inf32 = np.float32(np.inf)
-    nan32 = np.float32(np.nan)
-    tol = np.float32(tolerance_lines)
-    rows[:] = inf32
-    weak_row = np.empty(width, np.bool_)
-    for u in range(width):
-        k = line[0, u]
-        rows[0, u + 1] = k if k == k else inf32
-    rejected = 0
-    for v in range(height):
-        above = rows[(v + 2) % 3]
-        here = rows[v % 3]
-        below = rows[(v + 1) % 3]
-        if v + 1 < height:
-            for u in range(width):
-                k = line[v + 1, u]
-                below[u + 1] = k if k == k else inf32
-        else:
-            below[:] = inf32
-        slope = row_slope[v]
-        row_rejected = 0
-        if min_support == 1:
-            for u in range(width):
-                k = here[u + 1]
-                up = k - slope[u]
-                down = k + slope[u]
-                nearest = min(abs(above[u] - up), abs(above[u + 1] - up),
-                              abs(above[u + 2] - up), abs(here[u] - k), abs(here[u + 2] - k),
-                              abs(below[u] - down), abs(below[u + 1] - down),
-                              abs(below[u + 2] - down))
-                weak = (k < inf32) & ~(nearest <= tol)
-                weak_row[u] = weak
-                row_rejected += np.int32(weak)
-        else:
-            for u in range(width):
-                k = here[u + 1]
-                up = k - slope[u]
-                down = k + slope[u]
-                n = (np.int32(abs(above[u] - up) <= tol)
-                     + np.int32(abs(above[u + 1] - up) <= tol)
-                     + np.int32(abs(above[u + 2] - up) <= tol)
-                     + np.int32(abs(here[u] - k) <= tol) + np.int32(abs(here[u + 2] - k) <= tol)
-                     + np.int32(abs(below[u] - down) <= tol)
-                     + np.int32(abs(below[u + 1] - down) <= tol)
-                     + np.int32(abs(below[u + 2] - down) <= tol))
-                weak = (k < inf32) & (n < min_support)
-                weak_row[u] = weak
-                row_rejected += np.int32(weak)
-        for u in range(width if row_rejected else 0):     # rare: scalar
-            if weak_row[u]:
-                line[v, u] = nan32
-                depth[v, u] = nan32
-        rejected += row_rejected
-    return rejected
-
-
-@_jit
-def lateral_refine(line, depth, half, tolerance, analytic, line_centre, line_focal, alpha,
-                   beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
-                   min_depth, max_depth):
-    """Mean of each pixel's line and its row neighbours' on its surface; depth again.
-
-    The neighbours within ``half`` columns whose line is within ``tolerance`` of the
-    pixel's ``ℓ``: ``ℓ + Σ (ℓ_j − ℓ) / (n + 1)`` in float32, the differences summed from
-    the leftmost column to the rightmost; the depth of the mean as the finish
-    triangulates (float32 when analytic). ``line`` / ``depth`` (H, W) float32, NaN =
-    none, changed in place (each row reads its lines before the pass). The row buffers
-    are local: LLVM vectorises the loops only over arrays it knows apart. Returns the
-    pixels whose new depth leaves ``[min_depth, max_depth]`` (dropped). Numpy twin:
-    :func:`..lines.lateral_refine`.
-    """
-    height, width = line.shape
     nan32 = np.float32(np.nan)
     zero32 = np.float32(0.0)
     one32 = np.float32(1.0)
+    tol_surface = np.float32(surface_tol)
     tol = np.float32(tolerance)
     inv_focal = 1.0 / line_focal
     lines_max = plane_offset.size - 1
@@ -953,60 +900,143 @@ def lateral_refine(line, depth, half, tolerance, analytic, line_centre, line_foc
     beta32 = np.float32(beta)
     min_d32 = _float32_at_least(min_depth)
     max_d32 = _float32_at_most(max_depth)
+    with_kept = kept.size > 0
+    with_counts = row_counts.shape[0] > 0
+    ring = np.full((3, width + 2), inf32)
+    weak_row = np.zeros(width, np.bool_)
     padded = np.full(width + 2 * half, nan32)
     total = np.empty(width, np.float32)
     count = np.empty(width, np.float32)
     mean = np.empty(width, np.float32)
     centre = padded[half:half + width]
+    for dv in (-1, 0):
+        j = row_from + dv
+        if 0 <= j < height:
+            slot = ring[j % 3]
+            for u in range(width):
+                k = src_line[j, u]
+                slot[u + 1] = k if k == k else inf32
+    filtered = 0
     dropped = 0
-    for v in range(height):
-        row = line[v]
-        for u in range(width):
-            k = row[u]
-            centre[u] = k
-            total[u] = zero32
-            count[u] = one32 if k == k else zero32
-        for du in range(-half, half + 1):
-            if du == 0:
-                continue
-            # a view per offset: indices from 0 up, so no negative-index wraparound
-            # select blocks the vector loop
-            side = padded[half + du:half + du + width]
+    for v in range(row_from, row_to):
+        above = ring[(v + 2) % 3]
+        here = ring[v % 3]
+        below = ring[(v + 1) % 3]
+        if v + 1 < height:
+            next_row = src_line[v + 1]
             for u in range(width):
-                d = side[u] - centre[u]
-                near = abs(d) <= tol
-                total[u] += d if near else zero32
-                count[u] += one32 if near else zero32
-        for u in range(width):
-            mean[u] = centre[u] + total[u] / count[u]
-        row_dropped = 0
-        if analytic:
-            depth_row = depth[v]
-            ray_a_row = ray_a[v]
-            ray_b_row = ray_b[v]
-            for u in range(width):
-                ln = mean[u]
-                has = ln == ln
-                z = _depth_of_line(ln, ray_a_row[u], ray_b_row[u], centre32, inv_focal32,
-                                   alpha32, beta32)
-                keep = has & (z >= min_d32) & (z <= max_d32)
-                row_dropped += np.int32(has & ~keep)
-                row[u] = ln if keep else nan32
-                depth_row[u] = z if keep else nan32
+                k = next_row[u]
+                below[u + 1] = k if k == k else inf32
         else:
+            below[:] = inf32
+        if with_kept and kept[v]:
             for u in range(width):
-                ln = mean[u]
-                if not ln == ln:
+                dst_line[v, u] = kept_line[v, u]
+                dst_depth[v, u] = kept_depth[v, u]
+            filtered += row_counts[v, 0]
+            dropped += row_counts[v, 1]
+            continue
+        # 1. surface support (on the unfiltered rows of the ring)
+        row_filtered = 0
+        if min_support > 0:
+            slope = row_slope[v]
+            if min_support == 1:
+                for u in range(width):
+                    k = here[u + 1]
+                    up = k - slope[u]
+                    down = k + slope[u]
+                    nearest = min(abs(above[u] - up), abs(above[u + 1] - up),
+                                  abs(above[u + 2] - up), abs(here[u] - k),
+                                  abs(here[u + 2] - k), abs(below[u] - down),
+                                  abs(below[u + 1] - down), abs(below[u + 2] - down))
+                    weak = (k < inf32) & ~(nearest <= tol_surface)
+                    weak_row[u] = weak
+                    row_filtered += np.int32(weak)
+            else:
+                for u in range(width):
+                    k = here[u + 1]
+                    up = k - slope[u]
+                    down = k + slope[u]
+                    n = (np.int32(abs(above[u] - up) <= tol_surface)
+                         + np.int32(abs(above[u + 1] - up) <= tol_surface)
+                         + np.int32(abs(above[u + 2] - up) <= tol_surface)
+                         + np.int32(abs(here[u] - k) <= tol_surface)
+                         + np.int32(abs(here[u + 2] - k) <= tol_surface)
+                         + np.int32(abs(below[u] - down) <= tol_surface)
+                         + np.int32(abs(below[u + 1] - down) <= tol_surface)
+                         + np.int32(abs(below[u + 2] - down) <= tol_surface))
+                    weak = (k < inf32) & (n < min_support)
+                    weak_row[u] = weak
+                    row_filtered += np.int32(weak)
+        row_dropped = 0
+        if half <= 0:
+            for u in range(width):
+                dst_line[v, u] = src_line[v, u]
+                dst_depth[v, u] = src_depth[v, u]
+            for u in range(width if row_filtered else 0):     # rare: scalar
+                if weak_row[u]:
+                    dst_line[v, u] = nan32
+                    dst_depth[v, u] = nan32
+        else:
+            # 2. the row mean of the filtered row
+            src_row = src_line[v]
+            for u in range(width):
+                k = src_row[u]
+                centre[u] = k
+                total[u] = zero32
+                count[u] = one32 if k == k else zero32
+            for u in range(width if row_filtered else 0):     # rare: scalar
+                if weak_row[u]:
+                    centre[u] = nan32
+                    count[u] = zero32
+            for du in range(-half, half + 1):
+                if du == 0:
                     continue
-                z = _triangulate_line(np.float64(ln), v, u, False, line_centre, inv_focal,
-                                      alpha, beta, ray_a, ray_b, ray_x, ray_y,
-                                      plane_normal, plane_offset, steps, lines_max)
-                keep = z >= min_depth and z <= max_depth
-                row_dropped += 0 if keep else 1
-                line[v, u] = ln if keep else nan32
-                depth[v, u] = np.float32(z) if keep else nan32
+                # a view per offset: indices from 0 up, so no negative-index wraparound
+                # select blocks the vector loop
+                side = padded[half + du:half + du + width]
+                for u in range(width):
+                    d = side[u] - centre[u]
+                    near = abs(d) <= tol
+                    total[u] += d if near else zero32
+                    count[u] += one32 if near else zero32
+            for u in range(width):
+                mean[u] = centre[u] + total[u] / count[u]
+            line_out = dst_line[v]
+            depth_out = dst_depth[v]
+            if analytic:
+                ray_a_row = ray_a[v]
+                ray_b_row = ray_b[v]
+                for u in range(width):
+                    ln = mean[u]
+                    has = ln == ln
+                    z = _depth_of_line(ln, ray_a_row[u], ray_b_row[u], centre32,
+                                       inv_focal32, alpha32, beta32)
+                    keep = has & (z >= min_d32) & (z <= max_d32)
+                    row_dropped += np.int32(has & ~keep)
+                    line_out[u] = ln if keep else nan32
+                    depth_out[u] = z if keep else nan32
+            else:
+                for u in range(width):
+                    ln = mean[u]
+                    if not ln == ln:
+                        line_out[u] = nan32
+                        depth_out[u] = nan32
+                        continue
+                    z = _triangulate_line(np.float64(ln), v, u, False, line_centre,
+                                          inv_focal, alpha, beta, ray_a, ray_b, ray_x,
+                                          ray_y, plane_normal, plane_offset, steps,
+                                          lines_max)
+                    keep = z >= min_depth and z <= max_depth
+                    row_dropped += 0 if keep else 1
+                    line_out[u] = ln if keep else nan32
+                    depth_out[u] = np.float32(z) if keep else nan32
+        if with_counts:
+            row_counts[v, 0] = row_filtered
+            row_counts[v, 1] = row_dropped
+        filtered += row_filtered
         dropped += row_dropped
-    return dropped
+    return filtered, dropped
 
 
 @_jit
@@ -1368,6 +1398,80 @@ def _clipped_fits_dense(line, run_start, v, half, below, fit_row, acc_k, acc_jk,
         fit_row[u] = fit if need else f
 
 
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _refit_off_pixel(i, flagged, line, off_mask, run_start, support, half, min_support,
+                     analytic, line_centre, inv_focal, alpha, beta, ray_a, ray_b, ray_x,
+                     ray_y, plane_normal, plane_offset, steps, lines_max, min_depth,
+                     max_depth, columns, out_line, out_depth):
+    """Refit, without the off pixels, the pixels whose window holds off pixel ``i``.
+
+    The column code's second fit (windows without an off pixel keep their first fit):
+    the rows of the pixel's column whose window reaches it, with the window's integer
+    moments slid down the column (one row in, one out: exact, any order). A pixel's refit
+    depends only on its run and the off flags, so each is done once: per column, where
+    the last refit stopped (``columns`` (W, 8) int64: the next row, its run, the window
+    moments ``c, m1, m2, mk, mjk`` and the window's last row slid there; row −1 = none).
+    Flags come in row order, so a column's refit ranges in one run only grow downwards:
+    the next flag resumes the slide (the same integers) and never revisits a row.
+    Reads the lines, runs, support counts and off flags of rows ``≤ v0 + 2·half + 1``.
+    Returns the change in valid pixels.
+    """
+    height = line.shape[0]
+    v0 = flagged[i, 0]
+    u = flagged[i, 1]
+    s = run_start[v0, u]
+    e = v0
+    while e + 1 < min(v0 + half + 1, height) and run_start[e + 1, u] == s:
+        e += 1
+    first = max(v0 - half, s)
+    if columns[u, 1] == s and first <= columns[u, 0] <= e + 1:
+        first = columns[u, 0]
+        c, m1, m2, mk, mjk, hi = (columns[u, 2], columns[u, 3], columns[u, 4],
+                                  columns[u, 5], columns[u, 6], columns[u, 7])
+    else:
+        lo = max(first - half, s)
+        hi = first
+        while hi + 1 < min(first + half + 1, height) and run_start[hi + 1, u] == s:
+            hi += 1
+        c = m1 = m2 = mk = mjk = 0
+        for j in range(lo, hi + 1):
+            dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
+            c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
+    valid = 0
+    for v in range(first, e + 1):
+        k = line[v, u]
+        f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
+        ln = np.float64(np.float32(f)) if f == f else np.float64(k)
+        was = out_depth[v, u] == out_depth[v, u]
+        keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0
+        z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
+                              ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
+                              steps, lines_max)
+        keep = keep and z >= min_depth and z <= max_depth
+        out_line[v, u] = ln if keep else np.nan
+        out_depth[v, u] = z if keep else np.nan
+        valid += (1 if keep else 0) - (1 if was else 0)
+        # slide to v + 1: row v − half leaves (once inside the run), row v + 1 + half
+        # enters while the run reaches it
+        if v - half >= s:
+            dc, d1, d2, dk, djk = _row_moments(line, off_mask, v - half, u, s)
+            c, m1, m2, mk, mjk = c - dc, m1 - d1, m2 - d2, mk - dk, mjk - djk
+        j = v + 1 + half
+        if hi == j - 1 and j < height and run_start[j, u] == s:
+            hi = j
+            dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
+            c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
+    columns[u, 0] = e + 1
+    columns[u, 1] = s
+    columns[u, 2], columns[u, 3], columns[u, 4] = c, m1, m2
+    columns[u, 5], columns[u, 6], columns[u, 7] = mk, mjk, hi
+    return valid
+
+
+REFIT_COLUMNS = 8
+""":func:`_refit_off_pixel`'s per-column state (the ``columns`` scratch's second axis)."""
+
+
 @_jit
 def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_centre,
                   line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
@@ -1383,10 +1487,10 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
     Σ j·k summed over its rows, the row sums in closed form: exact, so the same fit as the
     column code) — one by one, or in a row with more than ``width / CLIPPED_DENSE_DIVISOR``
     of them all at once (:func:`_clipped_fits_dense`). Pixels more than ``reject`` off their
-    fit are listed in ``flagged``; afterwards every pixel whose window holds one is fitted
-    again without them (the column code's second fit; windows without one keep their first
-    fit, as there) — rare: isolated off-by-one decodes. Each row is done in short straight
-    loops that LLVM vectorises.
+    fit are listed in ``flagged``; once the rows around one are read, every pixel whose
+    window holds it is fitted again without them (the column code's second fit; windows
+    without one keep their first fit, as there) — rare: isolated off-by-one decodes. Each
+    row is done in short straight loops that LLVM vectorises.
 
     Scratch (reused across scans): ``run_start`` (H, W) int32, ``window_sum`` (W,) int32,
     ``off_mask`` (H, W) uint8 (zero on entry and on return), ``flagged`` (H·W, 2) int32,
@@ -1404,12 +1508,12 @@ def refine_finish(line, refine, half, jump, reject, min_support, analytic, line_
         min_depth, max_depth, run_start, window_sum, off_mask, flagged, fit_row,
         support_row, out_line, out_depth, support, 0, line.shape[0] + lag,
         np.zeros(REFINE_STATE_SIZE, np.int64), np.zeros((3, 2, width + 2), np.int32),
-        np.empty(width, np.int32))
+        np.empty(width, np.int32), np.empty((width, REFIT_COLUMNS), np.int64))
 
 
-REFINE_STATE_SIZE = 4
+REFINE_STATE_SIZE = 5
 """:func:`refine_finish_rows`'s counters carried between calls: rejected, valid, decoded
-pixels and listed off pixels so far."""
+pixels, listed off pixels and those refitted so far."""
 
 
 @_jit
@@ -1417,7 +1521,8 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
                        line_centre, line_focal, alpha, beta, ray_a, ray_b, ray_x, ray_y,
                        plane_normal, plane_offset, steps, min_depth, max_depth, run_start,
                        window_sum, off_mask, flagged, fit_row, support_row, out_line,
-                       out_depth, support, row_from, row_to, state, pairs, run_row):
+                       out_depth, support, row_from, row_to, state, pairs, run_row,
+                       refit_columns):
     """:func:`refine_finish`'s row loop from step ``row_from`` to ``row_to``, resumable.
 
     The loop's steps ``r`` run over ``[0, H + lag)`` (``lag = half`` with ``refine``,
@@ -1426,10 +1531,13 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
     call's results, provided the rows read do not change in between: everything the loop
     carries from step to step is in the scratch (``window_sum``, ``run_start``,
     ``off_mask`` / ``flagged``, ``support``), in ``state`` (``REFINE_STATE_SIZE`` int64:
-    the counters) and in ``pairs`` (3, 2, W + 2) int32 / ``run_row`` (W,) int32. The
-    first call (``row_from`` 0) resets them; the call that reaches ``H + lag`` refits
-    around the off pixels and clears ``off_mask``. Returns the counters so far, as
-    :func:`refine_finish`.
+    the counters) and in ``pairs`` (3, 2, W + 2) int32 / ``run_row`` (W,) int32 /
+    ``refit_columns`` (W, ``REFIT_COLUMNS``) int64. The first call (``row_from`` 0)
+    resets them. Each off pixel's refit (:func:`_refit_off_pixel`) runs as soon as every
+    row it reads is read and flagged — at step ``v0 + 3·half + 1`` —, so after step ``r``
+    rows ``≤ r − 4·half − 1`` are final (rows ``≤ r − lag`` without the fit, which flags
+    nothing); the call that reaches ``H + lag`` refits around the rest and clears
+    ``off_mask``. Returns the counters so far, as :func:`refine_finish`.
     """
     height, width = line.shape
     full = 2 * half + 1
@@ -1451,10 +1559,13 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
         pairs[:] = 0
         window_sum[:] = 0
         state[:] = 0
+        refit_columns[:, 0] = -1
+        refit_columns[:, 1] = -1
     rejected = state[0]
     valid = state[1]
     decoded = state[2]
     nflag = state[3]
+    nref = state[4]
     lag = half if refine else 0
     # a dense row's clipped windows, all at once: Σ k, Σ j·k over the window's rows, the
     # rows below / above the pixel in it, and whether the run still goes on downwards
@@ -1643,75 +1754,35 @@ def refine_finish_rows(line, refine, half, jump, reject, min_support, analytic,
         rejected += row_rejected
         valid += row_valid
         decoded += row_decoded
+        # 6. refits whose rows are all read and flagged: off pixel rows ≤ r − 3·half − 1
+        # (a refit reads rows ≤ v0 + 2·half + 1, flagged by step v0 + 3·half + 1), so
+        # rows ≤ r − 4·half − 1 are final
+        while nref < nflag and flagged[nref, 0] + 3 * half + 1 <= r:
+            valid += _refit_off_pixel(nref, flagged, line, off_mask, run_start, support,
+                                      half, min_support, analytic, line_centre, inv_focal,
+                                      alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
+                                      plane_offset, steps, lines_max, min_depth, max_depth,
+                                      refit_columns, out_line, out_depth)
+            nref += 1
     state[0] = rejected
     state[1] = valid
     state[2] = decoded
     state[3] = nflag
+    state[4] = nref
     if row_to < height + lag:
         return rejected, valid, nflag, decoded
-    # refit, without the off pixels, every pixel whose window holds one (the column
-    # code's second fit; windows without an off pixel keep their first fit): per off
-    # pixel the rows of its column whose window reaches it, with the window's integer
-    # moments slid down the column (one row in, one out: exact, any order). A pixel's
-    # refit depends only on its run and the off flags, so each is done once: per column,
-    # where the last refit stopped (the next row, its run and the window moments slid
-    # there). Flags come in row order, so a column's refit ranges in one run only grow
-    # downwards: the next flag resumes the slide (the same integers) and never revisits
-    # a row.
-    resume_row = np.full(width if nflag else 0, -1, np.int64)
-    resume_run = np.full(width if nflag else 0, -1, np.int64)
-    resume = np.zeros((width if nflag else 0, 6), np.int64)   # c, m1, m2, mk, mjk, hi
-    for i in range(nflag):
-        v0 = flagged[i, 0]
-        u = flagged[i, 1]
-        s = run_start[v0, u]
-        e = v0
-        while e + 1 < min(v0 + half + 1, height) and run_start[e + 1, u] == s:
-            e += 1
-        first = max(v0 - half, s)
-        if resume_run[u] == s and first <= resume_row[u] <= e + 1:
-            first = resume_row[u]
-            c, m1, m2, mk, mjk, hi = (resume[u, 0], resume[u, 1], resume[u, 2],
-                                      resume[u, 3], resume[u, 4], resume[u, 5])
-        else:
-            lo = max(first - half, s)
-            hi = first
-            while hi + 1 < min(first + half + 1, height) and run_start[hi + 1, u] == s:
-                hi += 1
-            c = m1 = m2 = mk = mjk = 0
-            for j in range(lo, hi + 1):
-                dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
-                c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
-        for v in range(first, e + 1):
-            k = line[v, u]
-            f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
-            ln = np.float64(np.float32(f)) if f == f else np.float64(k)
-            was = out_depth[v, u] == out_depth[v, u]
-            keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0
-            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha,
+    # the refits not done yet
+    while nref < nflag:
+        valid += _refit_off_pixel(nref, flagged, line, off_mask, run_start, support, half,
+                                  min_support, analytic, line_centre, inv_focal, alpha,
                                   beta, ray_a, ray_b, ray_x, ray_y, plane_normal,
-                                  plane_offset, steps, lines_max)
-            keep = keep and z >= min_depth and z <= max_depth
-            out_line[v, u] = ln if keep else np.nan
-            out_depth[v, u] = z if keep else np.nan
-            valid += (1 if keep else 0) - (1 if was else 0)
-            # slide to v + 1: row v − half leaves (once inside the run), row v + 1 + half
-            # enters while the run reaches it
-            if v - half >= s:
-                dc, d1, d2, dk, djk = _row_moments(line, off_mask, v - half, u, s)
-                c, m1, m2, mk, mjk = c - dc, m1 - d1, m2 - d2, mk - dk, mjk - djk
-            j = v + 1 + half
-            if hi == j - 1 and j < height and run_start[j, u] == s:
-                hi = j
-                dc, d1, d2, dk, djk = _row_moments(line, off_mask, j, u, s)
-                c, m1, m2, mk, mjk = c + dc, m1 + d1, m2 + d2, mk + dk, mjk + djk
-        resume_row[u] = e + 1
-        resume_run[u] = s
-        resume[u, 0], resume[u, 1], resume[u, 2] = c, m1, m2
-        resume[u, 3], resume[u, 4], resume[u, 5] = mk, mjk, hi
+                                  plane_offset, steps, lines_max, min_depth, max_depth,
+                                  refit_columns, out_line, out_depth)
+        nref += 1
     for i in range(nflag):
         off_mask[flagged[i, 0], flagged[i, 1]] = 0
     state[1] = valid
+    state[4] = nref
     return rejected, valid, nflag, decoded
 
 

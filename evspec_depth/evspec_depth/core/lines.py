@@ -352,12 +352,8 @@ def lateral_refine(line, depth, geometry, half_px, tolerance_lines, min_depth_m,
     ``[min_depth_m, max_depth_m]`` is dropped (NaN). Returns the pixels dropped.
     """
     if resolve_backend(backend) == 'numba':
-        g = geometry
-        return int(numba_kernels().lateral_refine(
-            line, depth, int(half_px), float(tolerance_lines), bool(g.analytic),
-            g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a, g.ray_b,
-            g.ray_x, g.ray_y, g.plane_normal, g.plane_offset, g.plane_table_steps,
-            float(min_depth_m), float(max_depth_m)))
+        return surface_lateral_rows(line, depth, geometry, None, 0.0, 0, half_px,
+                                    tolerance_lines, min_depth_m, max_depth_m)[1]
     width = line.shape[1]
     tol = np.float32(tolerance_lines)
     padded = np.pad(line, ((0, 0), (half_px, half_px)), constant_values=np.nan)
@@ -395,9 +391,8 @@ def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
     lines. Returns the number of pixels dropped.
     """
     if resolve_backend(backend) == 'numba':
-        rows = np.empty((3, line.shape[1] + 2), np.float32)
-        return int(numba_kernels().surface_support_filter(
-            line, depth, row_slope, float(tolerance_lines), int(min_support), rows))
+        return surface_lateral_rows(line, depth, None, row_slope, tolerance_lines,
+                                    min_support, 0, 0.0, 0.0, 0.0)[0]
     tol = np.float32(tolerance_lines)
     height, width = line.shape
     padded = np.pad(line, 1, constant_values=np.nan)
@@ -413,3 +408,43 @@ def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
     line[weak] = np.nan
     depth[weak] = np.nan
     return int(np.count_nonzero(weak))
+
+
+_NO_ROWS = np.zeros(0, np.uint8)
+_NO_COUNTS = np.zeros((0, 2), np.int32)
+_NO_RAYS = np.zeros((0, 0), np.float32)
+# the triangulation's arguments where no row mean runs (typed as a geometry's: one kernel)
+_NO_GEOMETRY = (False, 0.0, 1.0, 0.0, 0.0, _NO_RAYS, _NO_RAYS, _NO_RAYS, _NO_RAYS,
+                np.zeros((2, 3)), np.zeros(2), 1)
+
+
+def surface_lateral_rows(line, depth, geometry, row_slope, surface_tolerance_lines,
+                         min_support, half_px, tolerance_lines, min_depth_m, max_depth_m,
+                         out=None, rows=None, kept=None, row_counts=None):
+    """:func:`surface_support_filter` then :func:`lateral_refine` in one row loop (numba).
+
+    The same pixels and counts as the two numpy functions one after the other
+    (``min_support`` 0: no filter, ``row_slope`` may be None; ``half_px`` 0: no mean,
+    ``geometry`` may be None). ``out``: ``(line, depth)`` (H, W) float32 the rows go to
+    (default in place); ``rows``: ``(first, stop)`` (default all; a first row > 0 only
+    into ``out``: the filter reads the unfiltered row above); ``kept``: ``(mask (H,)
+    uint8, line, depth)``, rows done before from the same source rows, copied instead,
+    their counts read from ``row_counts`` (H, 2) int32, where each row done writes its
+    (filtered, dropped by the mean). Returns ``(filtered, dropped by the mean)``.
+    """
+    dst_line, dst_depth = (line, depth) if out is None else out
+    first, stop = (0, line.shape[0]) if rows is None else rows
+    if first > 0 and dst_line is line:
+        raise ValueError('in place, the rows must start at row 0')
+    g = geometry
+    triangulation = _NO_GEOMETRY if g is None else (
+        bool(g.analytic), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
+        g.ray_b, g.ray_x, g.ray_y, g.plane_normal, g.plane_offset, g.plane_table_steps)
+    mask, kept_line, kept_depth = (_NO_ROWS, dst_line, dst_depth) if kept is None else kept
+    filtered, dropped = numba_kernels().surface_lateral_rows(
+        line, depth, dst_line, dst_depth, _NO_RAYS if row_slope is None else row_slope,
+        float(surface_tolerance_lines), int(min_support), int(half_px),
+        float(tolerance_lines), *triangulation, float(min_depth_m), float(max_depth_m),
+        int(first), int(stop), mask, kept_line, kept_depth,
+        _NO_COUNTS if row_counts is None else row_counts)
+    return int(filtered), int(dropped)

@@ -168,7 +168,8 @@ class DepthResult:
     many of those rows the close kept; ``early_refined_rows``: how many rows the sub-line
     fit, support filter and triangulation had finished while the scan arrived, which the
     close kept (its loop resumed after them); ``early_envelope_rows``: the same for the
-    envelope's first pass.
+    envelope's first pass; ``early_filtered_rows``: for the surface-support filter and
+    the row mean (the rows the close copied: those not near a pixel the fit flagged).
     """
 
     depth: np.ndarray
@@ -181,6 +182,7 @@ class DepthResult:
     early_rows: int = 0
     early_refined_rows: int = 0
     early_envelope_rows: int = 0
+    early_filtered_rows: int = 0
 
     @property
     def latency_us(self):
@@ -312,7 +314,10 @@ class EarlyDecode:
     ``rows_read`` how many rows of ``line_int`` it has read (their lines as read are in
     ``lines_read``), ``out_line`` / ``out_depth`` its outputs. The close resumes the
     loop there when those rows of its final lines (after the floor, the layer split and
-    the envelope) equal what was read, bit for bit, and runs it whole otherwise.
+    the envelope) equal what was read, bit for bit, and runs it whole otherwise. The
+    surface-support filter and the row mean follow the finish (rows ``< filtered_rows``,
+    into ``filtered_line`` / ``filtered_depth``, per-row counts in ``filter_counts``):
+    a close that resumed the finish copies them but near the pixels the fit flagged.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
@@ -335,6 +340,10 @@ class EarlyDecode:
         self.lines_read = None
         self.out_line = None
         self.out_depth = None
+        self.filtered_rows = 0
+        self.filtered_line = None
+        self.filtered_depth = None
+        self.filter_counts = None
 
     @property
     def rows(self):
@@ -429,6 +438,7 @@ class DepthEstimator:
                 'refine_state': np.zeros(numba_kernels().REFINE_STATE_SIZE, np.int64),
                 'refine_pairs': np.zeros((3, 2, width + 2), np.int32),
                 'run_row': np.empty(width, np.int32),
+                'refit_columns': np.empty((width, numba_kernels().REFIT_COLUMNS), np.int64),
                 'gate': np.empty((height, width), np.uint8),
                 'layer_pixels': np.zeros((height, width), np.uint8),
                 'floor_flags': np.empty((height, width), np.uint8),
@@ -692,20 +702,31 @@ class DepthEstimator:
             line, depth, rejected = self.finalize(line_int, fit, support)
             valid = int(np.count_nonzero(np.isfinite(depth)))
             decoded = int(np.count_nonzero(line_int >= 0))
-        off_surface = 0
-        if support > 0 and c.surface_support_lines > 0:
-            off_surface = ln.surface_support_filter(line, depth, self._row_slope,
-                                                    c.surface_support_lines, support,
-                                                    self.backend)
-            valid -= off_surface
-        ms['finalize'] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
-        lateral_dropped = 0
-        if c.refine and c.refine_lateral_px > 0:
-            lateral_dropped = ln.lateral_refine(line, depth, g, c.refine_lateral_px,
-                                                c.refine_lateral_lines, c.min_depth_m,
-                                                c.max_depth_m, self.backend)
-            valid -= lateral_dropped
+        off_surface = lateral_dropped = filtered_early = 0
+        surface_support = self._surface_support(support)
+        if fast:
+            ms['finalize'] = 1e3 * (time.perf_counter() - t)
+            t = time.perf_counter()
+            # the surface filter and the row mean in one row loop, resumed after the rows
+            # done while the scan arrived when the finish resumed after them
+            kept = self._filtered_early(early) if refined_early else None
+            if surface_support or self._lateral_px:
+                off_surface, lateral_dropped = self._surface_lateral(
+                    line, depth, surface_support, kept=kept,
+                    row_counts=None if kept is None else early.filter_counts)
+            filtered_early = 0 if kept is None else int(np.count_nonzero(kept[0]))
+        else:
+            if surface_support:
+                off_surface = ln.surface_support_filter(line, depth, self._row_slope,
+                                                        c.surface_support_lines,
+                                                        surface_support, self.backend)
+            ms['finalize'] = 1e3 * (time.perf_counter() - t)
+            t = time.perf_counter()
+            if self._lateral_px:
+                lateral_dropped = ln.lateral_refine(line, depth, g, c.refine_lateral_px,
+                                                    c.refine_lateral_lines, c.min_depth_m,
+                                                    c.max_depth_m, self.backend)
+        valid -= off_surface + lateral_dropped
         ms['lateral'] = 1e3 * (time.perf_counter() - t)
         ms['depth'] = sum(ms.values())
         if early is not None:
@@ -726,7 +747,8 @@ class DepthEstimator:
                            early_rows=0 if early is None else
                            int(np.count_nonzero(redo == 0)),
                            early_refined_rows=refined_early,
-                           early_envelope_rows=envelope_early)
+                           early_envelope_rows=envelope_early,
+                           early_filtered_rows=filtered_early)
 
     def _decode_in_kernel(self, field_, prior):
         """Tell whether :meth:`_decode` runs the numba kernel (else the numpy path)."""
@@ -1038,10 +1060,69 @@ class DepthEstimator:
             g.plane_normal, g.plane_offset, g.plane_table_steps, c.min_depth_m,
             c.max_depth_m, b['run_start'], b['window_sum'], b['off_mask'], b['off_pixels'],
             b['fit_row'], b['support_row'], out_line, out_depth, b['support'],
-            int(step_from), int(step_to), b['refine_state'], b['refine_pairs'], b['run_row'])
+            int(step_from), int(step_to), b['refine_state'], b['refine_pairs'], b['run_row'],
+            b['refit_columns'])
         lag = c.refine_half_window if c.refine else 0
         self._open_off_pixels = 0 if step_to >= line_int.shape[0] + lag else int(counts[2])
         return counts
+
+    def _surface_support(self, support):
+        """Return the surface filter's ``min_support`` (0 = off) for the finish's one."""
+        return support if support > 0 and self.config.surface_support_lines > 0 else 0
+
+    @property
+    def _lateral_px(self):
+        """Return the row mean's half width [px] (0 = off; none without the fit)."""
+        c = self.config
+        return int(c.refine_lateral_px) if c.refine and c.refine_lateral_px > 0 else 0
+
+    def _surface_lateral(self, line, depth, surface_support, out=None, rows=None,
+                         kept=None, row_counts=None):
+        """:func:`.lines.surface_lateral_rows` with this estimator's settings (numba)."""
+        c = self.config
+        return ln.surface_lateral_rows(
+            line, depth, self.geometry, self._row_slope, c.surface_support_lines,
+            surface_support, self._lateral_px, c.refine_lateral_lines, c.min_depth_m,
+            c.max_depth_m, out=out, rows=rows, kept=kept, row_counts=row_counts)
+
+    def _filter_early(self, early):
+        """Filter and average the early rows the finish will not change again.
+
+        Into ``early.filtered_line`` / ``filtered_depth`` (the finish's own rows stay as
+        they are, for the close to read), per-row counts in ``early.filter_counts``: the
+        rows the finish made final (with the sub-line fit: its refits around the pixels it
+        flagged run ``3·half + 1`` steps after them, see ``refine_finish_rows``) but the
+        last, whose filter reads the row below.
+        """
+        c = self.config
+        half = c.refine_half_window
+        final = early.refine_step - (4 * half + 1 if c.refine else 0)
+        stop = final - 1
+        surface_support = self._surface_support(c.min_support if c.outlier_filter else 0)
+        if stop <= early.filtered_rows or not (surface_support or self._lateral_px):
+            return
+        if early.filtered_line is None:
+            shape = early.line_int.shape
+            early.filtered_line = np.empty(shape, np.float32)
+            early.filtered_depth = np.empty(shape, np.float32)
+            early.filter_counts = np.zeros((shape[0], 2), np.int32)
+        self._surface_lateral(early.out_line, early.out_depth, surface_support,
+                              out=(early.filtered_line, early.filtered_depth),
+                              rows=(early.filtered_rows, stop),
+                              row_counts=early.filter_counts)
+        early.filtered_rows = stop
+
+    def _filtered_early(self, early):
+        """Return the early filtered rows the close copies (``kept``), or None.
+
+        The ``kept`` of :meth:`_surface_lateral`; called when the finish resumed after the
+        early rows: their lines are the close's, and the rows it filtered were final.
+        """
+        if early is None or early.filtered_rows <= 0:
+            return None
+        mask = np.zeros(early.line_int.shape[0], np.uint8)
+        mask[:early.filtered_rows] = 1
+        return (mask, early.filtered_line, early.filtered_depth)
 
     def _finish_early(self, tmap, early, rows):
         """Run the envelope's first pass and the finish over the first ``rows`` early rows.
@@ -1080,6 +1161,7 @@ class DepthEstimator:
         self._refine_rows(early.line_int, support, early.out_line, early.out_depth,
                           early.refine_step, step_to)
         early.refine_step = step_to
+        self._filter_early(early)
 
     def _early_envelope(self, early, redo, relabelled, read_same):
         """Return the early envelope pass (``first_pass``) when the close can go on from it.
