@@ -49,21 +49,25 @@ def test_rows_decoded_while_the_scan_arrives_give_the_whole_scans_depth(plane_sc
     reference = est.depth_from_events(events, origin)
     partial = _partial(est, events, origin)
     early = partial.early
-    assert early is not None and len(early.bands) >= 2
+    assert early is not None and len(early.bands) >= 1
     assert early.rows >= 0.6 * est.geometry.height      # rows past the scan's end wait
     state = est._buffers()['refine_state']
     assert 0 < state[4] <= state[3]     # off pixels refitted while it arrived
     result = est.depth_from_partial(partial)
     _assert_same(result, reference)
     assert result.early_rows == early.rows       # nothing changed since: all kept
-    # the finish ran over them too (all but the last refine_half_window rows it read),
-    # and the envelope's first pass (all but the last envelope_radius_px)
-    assert result.early_refined_rows == early.rows - est.config.refine_half_window
-    assert result.early_envelope_rows == early.rows - est.config.envelope_radius_px
-    # and the surface filter + row mean over the rows the refits around the fit's off
-    # pixels (3·half + 1 rows behind it) no longer change, but the last
-    half = est.config.refine_half_window
-    assert result.early_filtered_rows == early.rows - 4 * half - 2 > 0
+    # the envelope's first pass ran over them too (all but the last envelope_radius_px),
+    # the finish over the rows its further passes cannot move, (envelope_passes − 1) ·
+    # radius above (all but the last refine_half_window rows it read), and the surface
+    # filter + row mean over the rows the refits around the fit's off pixels (3·half + 1
+    # rows behind it) no longer change, but the last
+    c = est.config
+    half, radius = c.refine_half_window, c.envelope_radius_px
+    assert result.early_envelope_rows == early.rows - radius
+    readable = early.rows - radius - (c.envelope_passes - 1) * radius
+    assert early.finish_rows == readable
+    assert result.early_refined_rows == readable - half
+    assert result.early_filtered_rows == readable - 4 * half - 2 > 0
     assert result.ms['decode_early'] > 0
     monkeypatch.setattr(DepthEstimator, 'refine_while_arriving', False)
     unrefined = est.depth_from_partial(_partial(est, events, origin))
@@ -98,10 +102,11 @@ def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
     reference = est.depth_from_events(np.concatenate([events, late]), origin)
     _assert_same(result, reference)
     assert 0 < result.early_rows <= early.rows - 2
-    # the finish had read the changed rows: it runs whole at the close, and so does the
-    # envelope's first pass (a row it read was decoded again)
-    assert early.rows_read > v0 and result.early_refined_rows == 0
-    assert result.early_envelope_rows == 0
+    # the finish had read the changed rows: it runs whole at the close; the envelope's
+    # first pass goes on from the rows above the first changed row's neighbourhood (the
+    # late votes changed the field around v0 too: its rows there are decoded again)
+    assert early.finish_rows > min(v0, v1) and result.early_refined_rows == 0
+    assert 0 < result.early_envelope_rows <= min(v0, v1) - est.config.envelope_radius_px
 
 
 def test_a_band_decoded_with_a_field_the_close_does_not_find_is_decoded_again(
@@ -274,3 +279,36 @@ def test_the_envelopes_first_pass_goes_on_from_the_early_rows_with_their_moves(c
     assert result.early_envelope_rows > 0 and reference.stats['envelope_moved'] > 0
     early_moves = sum(n for start, n in counted.items() if start < result.early_envelope_rows)
     assert early_moves > 0
+
+
+def test_rows_quiet_after_their_surface_swept_past_are_decoded_before_the_depth_range_says(
+        calib, monkeypatch):
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable: only the numba path decodes early')
+    from evspec_depth.tools.depth_bench import simulate
+    _, events, origin, _ = simulate(calib, 'plane', 0.6, 2, 0)[1]     # rows full of events
+    est = DepthEstimator(calib)
+    reference = est.depth_from_events(events, origin)
+    quiet = _partial(est, events, origin)
+    _assert_same(est.depth_from_partial(quiet), reference)
+    monkeypatch.setattr(DepthEstimator, 'ROW_QUIET_US', 0.0)
+    ranged = _partial(est, events, origin)
+    _assert_same(est.depth_from_partial(ranged), reference)
+    # by the depth range alone the rows below ≈ 410 wait for the close (0.2 m could light
+    # them after the scan); quiet full rows are voted 2 ms after their last event
+    assert quiet.early.rows > ranged.early.rows + 64
+    # the rule itself: rows full of events, quiet since ROW_QUIET_US, their earliest
+    # possible line as long ago
+    monkeypatch.setattr(DepthEstimator, 'ROW_QUIET_US', 2000.0)
+    partial = est.open_time_map(origin)
+    height, width = est.geometry.shape
+    partial.row_pixels[:] = width
+    partial.row_last_us[:] = 5000.0
+    late = max(7000.0, float(est.row_open_us.max()) + 2000.0)
+    assert partial._quiet_rows(late) == height
+    assert partial._quiet_rows(6999.0) == 0                 # events 1.999 ms ago
+    partial.row_pixels[3] = int(0.8 * width)                # a row with empty pixels waits
+    assert partial._quiet_rows(late) == 3
+    monkeypatch.setattr(DepthEstimator, 'ROW_QUIET_US', 0.0)
+    assert partial._quiet_rows(late) == 0

@@ -173,21 +173,13 @@ def test_the_filter_and_the_mean_in_one_row_loop_in_parts_give_the_twins_result(
     have = np.isfinite(want_depth)
     np.testing.assert_array_equal(np.isfinite(whole[1]), have)
     np.testing.assert_allclose(whole[1][have], want_depth[have], rtol=1e-5)
-    # in two parts into other arrays (as while a scan arrives), then the rest in place
-    # copying the rows done: the same pixels and counts
+    # in parts into other arrays (as while a scan arrives, then at its close): the same
     height = g.shape[0]
     out = (np.empty_like(line), np.empty_like(depth))
-    counts = np.zeros((height, 2), np.int32)
-    first = ln.surface_lateral_rows(line, depth, *args, out=out, rows=(0, 150),
-                                    row_counts=counts)
-    second = ln.surface_lateral_rows(line, depth, *args, out=out, rows=(150, 300),
-                                     row_counts=counts)
-    assert counts[:300].sum(axis=0).tolist() == [first[0] + second[0], first[1] + second[1]]
-    kept = np.zeros(height, np.uint8)
-    kept[:300] = 1
-    rest = (line.copy(), depth.copy())
-    assert ln.surface_lateral_rows(*rest, *args, kept=(kept, *out), row_counts=counts) == want
-    np.testing.assert_array_equal(rest[0], whole[0])
-    np.testing.assert_array_equal(rest[1], whole[1])
+    counts = [ln.surface_lateral_rows(line, depth, *args, out=out, rows=rows)
+              for rows in ((0, 150), (150, 151), (151, height))]
+    assert tuple(np.sum(counts, axis=0)) == want
+    np.testing.assert_array_equal(out[0], whole[0])
+    np.testing.assert_array_equal(out[1], whole[1])
     with pytest.raises(ValueError, match='row 0'):
         ln.surface_lateral_rows(line, depth, *args, rows=(10, 20))

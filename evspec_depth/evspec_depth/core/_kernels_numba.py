@@ -858,8 +858,7 @@ def support_count(line, jump, out):
 def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, surface_tol,
                          min_support, half, tolerance, analytic, line_centre, line_focal,
                          alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                         steps, min_depth, max_depth, row_from, row_to, kept, kept_line,
-                         kept_depth, row_counts):
+                         steps, min_depth, max_depth, row_from, row_to):
     """Run the surface-support filter, then the row mean, over rows ``[row_from, row_to)``.
 
     Per row ``v``: (1, when ``min_support`` > 0) drop pixels with fewer than
@@ -875,10 +874,7 @@ def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, su
 
     ``src_*`` (H, W) float32 [lines, m], NaN = none: the finish's output; ``dst_*``: where
     the rows go — the same arrays (in place; then ``row_from`` must be 0: a row is
-    written once the rows below it are read) or others. ``kept`` (H,) uint8 (or empty):
-    rows copied from ``kept_line`` / ``kept_depth`` instead (done before, on the same
-    source rows), their counts read from ``row_counts``; ``row_counts`` (H, 2) int32 (or
-    empty): each row's (filtered, dropped by the mean). Three unfiltered rows of lines
+    written once the rows below it are read) or others. Three unfiltered rows of lines
     ride in a ring, ``inf`` for none and in the pads (a missing neighbour is infinitely
     far: with one neighbour needed the nearest of the eight decides — min and compare,
     vectorised); the mean's row buffers are local (LLVM vectorises the loops only over
@@ -900,8 +896,6 @@ def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, su
     beta32 = np.float32(beta)
     min_d32 = _float32_at_least(min_depth)
     max_d32 = _float32_at_most(max_depth)
-    with_kept = kept.size > 0
-    with_counts = row_counts.shape[0] > 0
     ring = np.full((3, width + 2), inf32)
     weak_row = np.zeros(width, np.bool_)
     padded = np.full(width + 2 * half, nan32)
@@ -929,13 +923,6 @@ def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, su
                 below[u + 1] = k if k == k else inf32
         else:
             below[:] = inf32
-        if with_kept and kept[v]:
-            for u in range(width):
-                dst_line[v, u] = kept_line[v, u]
-                dst_depth[v, u] = kept_depth[v, u]
-            filtered += row_counts[v, 0]
-            dropped += row_counts[v, 1]
-            continue
         # 1. surface support (on the unfiltered rows of the ring)
         row_filtered = 0
         if min_support > 0:
@@ -1031,9 +1018,6 @@ def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, su
                     row_dropped += 0 if keep else 1
                     line_out[u] = ln if keep else nan32
                     depth_out[u] = np.float32(z) if keep else nan32
-        if with_counts:
-            row_counts[v, 0] = row_filtered
-            row_counts[v, 1] = row_dropped
         filtered += row_filtered
         dropped += row_dropped
     return filtered, dropped
@@ -2804,11 +2788,14 @@ def _vote(tv, pe, po, scan_start_us, line_period_us, inv_period, nbins, hist, b,
 @_jit
 def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, out_time,
                              phase_even, phase_odd, scan_start_us, line_period_us, block,
-                             nbx, row_step, hist, tsum, tcount, voted_rows, changed_rows):
+                             nbx, row_step, hist, tsum, tcount, voted_rows, changed_rows,
+                             row_last_us, row_pixels):
     """:func:`time_map_first_add` that keeps the votes of rows ``< voted_rows`` current.
 
     ``changed_rows`` (H,) uint8 (size 0: not kept): set to 1 for every row ``< voted_rows``
-    whose map this call changes (the rows an early decode must redo).
+    whose map this call changes (the rows an early decode must redo). ``row_last_us``
+    (H,) float32 / ``row_pixels`` (H,) int32 (size 0: not kept): per row the latest time
+    written into its map [µs since the origin] and its pixels with a time.
 
     Those rows were voted already (:func:`block_hough_rows`); when a voting pixel there
     (every ``row_step``-th column) gets its time or an earlier one, its old votes are
@@ -2831,6 +2818,7 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
     blk = np.uint64(block)
     voted = np.uint64(max(voted_rows, 0))
     mark = changed_rows.size > 0
+    rows_kept = row_last_us.size > 0
     for i in range(t.size):
         if p[i] == 0:
             continue
@@ -2851,6 +2839,9 @@ def time_map_first_add_votes(t, x, y, p, origin_us, window_us, width, height, ou
             if fresh:
                 pixels += 1
             out_time[j] = rel
+            if rows_kept:
+                row_last_us[yi] = max(row_last_us[yi], rel)
+                row_pixels[yi] += np.int32(fresh)
             if mark and yi < voted:
                 changed_rows[yi] = 1
             if yi < voted and xi % step == 0:

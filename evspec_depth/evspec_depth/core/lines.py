@@ -410,8 +410,6 @@ def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
     return int(np.count_nonzero(weak))
 
 
-_NO_ROWS = np.zeros(0, np.uint8)
-_NO_COUNTS = np.zeros((0, 2), np.int32)
 _NO_RAYS = np.zeros((0, 0), np.float32)
 # the triangulation's arguments where no row mean runs (typed as a geometry's: one kernel)
 _NO_GEOMETRY = (False, 0.0, 1.0, 0.0, 0.0, _NO_RAYS, _NO_RAYS, _NO_RAYS, _NO_RAYS,
@@ -420,17 +418,15 @@ _NO_GEOMETRY = (False, 0.0, 1.0, 0.0, 0.0, _NO_RAYS, _NO_RAYS, _NO_RAYS, _NO_RAY
 
 def surface_lateral_rows(line, depth, geometry, row_slope, surface_tolerance_lines,
                          min_support, half_px, tolerance_lines, min_depth_m, max_depth_m,
-                         out=None, rows=None, kept=None, row_counts=None):
+                         out=None, rows=None):
     """:func:`surface_support_filter` then :func:`lateral_refine` in one row loop (numba).
 
     The same pixels and counts as the two numpy functions one after the other
     (``min_support`` 0: no filter, ``row_slope`` may be None; ``half_px`` 0: no mean,
     ``geometry`` may be None). ``out``: ``(line, depth)`` (H, W) float32 the rows go to
     (default in place); ``rows``: ``(first, stop)`` (default all; a first row > 0 only
-    into ``out``: the filter reads the unfiltered row above); ``kept``: ``(mask (H,)
-    uint8, line, depth)``, rows done before from the same source rows, copied instead,
-    their counts read from ``row_counts`` (H, 2) int32, where each row done writes its
-    (filtered, dropped by the mean). Returns ``(filtered, dropped by the mean)``.
+    into ``out``: the filter reads the unfiltered row above). Returns ``(filtered,
+    dropped by the mean)`` in those rows.
     """
     dst_line, dst_depth = (line, depth) if out is None else out
     first, stop = (0, line.shape[0]) if rows is None else rows
@@ -440,11 +436,9 @@ def surface_lateral_rows(line, depth, geometry, row_slope, surface_tolerance_lin
     triangulation = _NO_GEOMETRY if g is None else (
         bool(g.analytic), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
         g.ray_b, g.ray_x, g.ray_y, g.plane_normal, g.plane_offset, g.plane_table_steps)
-    mask, kept_line, kept_depth = (_NO_ROWS, dst_line, dst_depth) if kept is None else kept
     filtered, dropped = numba_kernels().surface_lateral_rows(
         line, depth, dst_line, dst_depth, _NO_RAYS if row_slope is None else row_slope,
         float(surface_tolerance_lines), int(min_support), int(half_px),
         float(tolerance_lines), *triangulation, float(min_depth_m), float(max_depth_m),
-        int(first), int(stop), mask, kept_line, kept_depth,
-        _NO_COUNTS if row_counts is None else row_counts)
+        int(first), int(stop))
     return int(filtered), int(dropped)

@@ -169,7 +169,7 @@ class DepthResult:
     fit, support filter and triangulation had finished while the scan arrived, which the
     close kept (its loop resumed after them); ``early_envelope_rows``: the same for the
     envelope's first pass; ``early_filtered_rows``: for the surface-support filter and
-    the row mean (the rows the close copied: those not near a pixel the fit flagged).
+    the row mean.
     """
 
     depth: np.ndarray
@@ -204,7 +204,9 @@ class PartialTimeMap:
 
     The votes are counted row by row as rows complete: once the scan is past the last
     line any depth in ``[min_depth_m, max_depth_m]`` could show a row (+ a latency
-    margin, ``DepthEstimator.row_complete_us``), the row is voted in one cache-friendly
+    margin, ``DepthEstimator.row_complete_us``) — or, sooner, once a row with events on
+    nearly all its pixels has been quiet a while (``DepthEstimator.ROW_QUIET_US``;
+    ``row_last_us`` / ``row_pixels`` per row) —, the row is voted in one cache-friendly
     pass, and a later event there (a very late pixel) updates its votes on the spot. At
     the close only the rows still open are voted.
 
@@ -236,6 +238,9 @@ class PartialTimeMap:
         self._votes = (np.zeros((nby * nbx, lf.HOUGH_BINS), np.float32),
                        np.zeros(nby * nbx, np.float64), np.zeros(nby * nbx, np.int32))
         self.changed_rows = np.zeros(g.height, np.uint8)
+        self.row_last_us = np.full(g.height, -np.inf, np.float32)
+        self.row_pixels = np.zeros(g.height, np.int32)
+        self._row_open_us = estimator.row_open_us
         self.early = None
 
     def add(self, events):
@@ -251,16 +256,37 @@ class PartialTimeMap:
             events['t'], events['x'], events['y'], events['p'], np.int64(self.origin_us),
             self.window_us, self._width, self._height, self._flat, g.phase_even_us,
             g.phase_odd_us, g.scan_start_us, g.line_period_us, self.block, self._nbx,
-            self.row_step, hist, tsum, tcount, self.voted_rows, self.changed_rows)
+            self.row_step, hist, tsum, tcount, self.voted_rows, self.changed_rows,
+            self.row_last_us, self.row_pixels)
         self.used += int(used)
         self.out_of_bounds += int(oob)
         self.outside_window += int(outside)
         self.pixels += int(pixels)
-        done = int(np.searchsorted(self._row_complete_us, now_us, side='right'))
+        done = max(int(np.searchsorted(self._row_complete_us, now_us, side='right')),
+                   self._quiet_rows(now_us))
         self._vote_rows(done)
         if self._estimator.decode_while_arriving:
             self._estimator.decode_early(self)
         self.ms += 1e3 * (time.perf_counter() - t0)
+
+    def _quiet_rows(self, now_us):
+        """Count the leading rows that look complete though they could still fire.
+
+        A row is taken as complete once it has events on ``ROW_QUIET_PIXELS`` of its
+        pixels, none changed its map for ``ROW_QUIET_US`` and the earliest line any depth
+        could show it passed as long ago: the surfaces it shows have been swept. A later
+        event there still counts (its votes are updated, the row is decoded again at the
+        close): a guess that only decides when the work is done.
+        """
+        if not self._estimator.ROW_QUIET_US:
+            return 0
+        wait = self._estimator.ROW_QUIET_US
+        start = self.voted_rows
+        quiet = ((self.row_last_us[start:] <= now_us - wait)
+                 & (self._row_open_us[start:] <= now_us - wait)
+                 & (self.row_pixels[start:] >= self._estimator.ROW_QUIET_PIXELS * self._width))
+        loud = np.flatnonzero(~quiet)
+        return start + (int(loud[0]) if loud.size else quiet.size)
 
     def _vote_rows(self, rows):
         if rows <= self.voted_rows:
@@ -307,17 +333,18 @@ class EarlyDecode:
     (``envelope_lines_rows``) runs over the rows whose ± ``envelope_radius_px``
     neighbourhood is decoded (``envelope_rows``; its moves and suspect flags so far in
     ``envelope_moves`` / ``envelope_count`` / ``envelope_suspects``): the close runs on from
-    there when none of the rows it read was decoded again and the layer split moved
-    nothing. The fused sub-line fit + support filter +
-    triangulation (``refine_finish_rows``) also
-    runs over the rows decoded so far: ``refine_step`` is the next step of its row loop,
-    ``rows_read`` how many rows of ``line_int`` it has read (their lines as read are in
-    ``lines_read``), ``out_line`` / ``out_depth`` its outputs. The close resumes the
-    loop there when those rows of its final lines (after the floor, the layer split and
-    the envelope) equal what was read, bit for bit, and runs it whole otherwise. The
+    there — from above the first row it read that changed, when one did — unless the
+    layer split moved pixels. The fused sub-line fit + support filter + triangulation
+    (``refine_finish_rows``) also runs over the rows decoded so far that the envelope can
+    no longer move: ``refine_step`` is the next step of its row loop, ``rows_read`` how
+    many rows of ``line_int`` the envelope has read and ``finish_rows`` the finish (their
+    lines as read are in ``lines_read``), ``out_line`` / ``out_depth`` its outputs. The
+    close resumes the loop there when those rows of its final lines (after the floor, the
+    layer split and the envelope) equal what was read, bit for bit, and runs it whole
+    otherwise. The
     surface-support filter and the row mean follow the finish (rows ``< filtered_rows``,
-    into ``filtered_line`` / ``filtered_depth``, per-row counts in ``filter_counts``):
-    a close that resumed the finish copies them but near the pixels the fit flagged.
+    into ``filtered_line`` / ``filtered_depth``, the pixels they dropped in
+    ``filtered_counts``): a close that resumed the finish goes on after them there.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
@@ -337,13 +364,14 @@ class EarlyDecode:
         self.envelope_suspects = None
         self.refine_step = 0
         self.rows_read = 0
+        self.finish_rows = 0
         self.lines_read = None
         self.out_line = None
         self.out_depth = None
         self.filtered_rows = 0
         self.filtered_line = None
         self.filtered_depth = None
-        self.filter_counts = None
+        self.filtered_counts = (0, 0)
 
     @property
     def rows(self):
@@ -379,6 +407,7 @@ class DepthEstimator:
         self._monotone = se.line_depth_monotonicity(self.geometry)
         self._row_slope = ln.line_row_slope(self.geometry)
         self.row_complete_us = self._row_completion_us()
+        self.row_open_us = self._row_open_us()
         # each pixel row's two block-row taps of the bilinear field (the decode's rule)
         taps = lf._upsample_taps(self.geometry.height, c.latency_block_px,
                                  self.block_model.shape[0])
@@ -390,9 +419,42 @@ class DepthEstimator:
         self._open_off_pixels = 0       # off_mask flags an unfinished refine left set
         self._refine_early_skips = 0    # scans whose finish waits for the close (retry)
 
+    ROW_QUIET_US = 2000.0
+    """Quiet time after which a row with events is taken as complete [µs] (0 = only by
+    the depth range, :attr:`row_complete_us`): a surface 1.6 ms behind its row's others —
+    0.4 m in front of a wall at 1 m — still comes in time (:meth:`PartialTimeMap.add`).
+    Plane at 0.6 m / 1 m: 440 / 456 rows decoded early instead of 328, the close 0.62 /
+    0.58 of its time; the statue, the wires and the branch 0.93–1.01 (their envelope
+    moves keep the finish for the close); doc/measurements.md, "Session 26"."""
+
+    ROW_QUIET_PIXELS = 0.9
+    """Fraction of a row's pixels with events before it can be taken as complete: a row
+    with empty pixels waits for the depth range, as background events there would change
+    it after its decode (0.25: the wire lamp's close 1.06 of its time)."""
+
     ROW_LATENCY_MARGIN_US = 1000.0
     """Latency allowed after a row's last possible line before its votes are counted [µs]
     (a later event still counts: it updates the row's votes on the spot)."""
+
+    def _row_open_us(self):
+        """Per row, the earliest time any depth in range can light it [µs] (H,) float32.
+
+        The first line ``[min_depth_m, max_depth_m]`` can show the row and its pass (no
+        latency: a lower bound); ``inf`` when unknown.
+        """
+        g = self.geometry
+        c = self.config
+        with np.errstate(invalid='ignore', divide='ignore'):
+            ends = [se.line_at_depth(g, np.full(g.shape, z)) for z in
+                    (c.min_depth_m, c.max_depth_m)]
+            first = np.min(np.stack(ends), axis=0)
+            row_first = np.min(np.where(np.isfinite(first), first, np.inf), axis=1)
+        out = np.full(g.height, np.inf, np.float32)
+        ok = np.isfinite(row_first)
+        k = np.clip(np.floor(row_first[ok]), 0, g.lines - 1).astype(np.int64)
+        phase = np.minimum(g.phase_even_us.min(axis=1), g.phase_odd_us.min(axis=1))[ok]
+        out[ok] = g.line_start_us[k] + phase
+        return out
 
     def _row_completion_us(self):
         """Per row, when its events are in [µs after the origin] (H,), non-decreasing.
@@ -673,8 +735,8 @@ class DepthEstimator:
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
             # (the early pass ran without the near rule: of no use where a layer is)
-            first = self._early_envelope(early, redo, relabelled, read_same) \
-                if fast and layer_pixels is None else None
+            first = self._early_envelope(early, line_int, redo, relabelled, read_same) \
+                if fast and early is not None and layer_pixels is None else None
             envelope_early = 0 if first is None else first[0]
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
@@ -707,14 +769,22 @@ class DepthEstimator:
         if fast:
             ms['finalize'] = 1e3 * (time.perf_counter() - t)
             t = time.perf_counter()
-            # the surface filter and the row mean in one row loop, resumed after the rows
-            # done while the scan arrived when the finish resumed after them
-            kept = self._filtered_early(early) if refined_early else None
+            # the surface filter and the row mean in one row loop; when the finish resumed
+            # after the early rows, after the rows of them filtered while the scan arrived
+            # (their lines are the close's, and the rows filtered were final)
             if surface_support or self._lateral_px:
-                off_surface, lateral_dropped = self._surface_lateral(
-                    line, depth, surface_support, kept=kept,
-                    row_counts=None if kept is None else early.filter_counts)
-            filtered_early = 0 if kept is None else int(np.count_nonzero(kept[0]))
+                if refined_early and early.filtered_rows > 0:
+                    filtered_early = early.filtered_rows
+                    off_surface, lateral_dropped = self._surface_lateral(
+                        line, depth, surface_support,
+                        out=(early.filtered_line, early.filtered_depth),
+                        rows=(filtered_early, line.shape[0]))
+                    off_surface += early.filtered_counts[0]
+                    lateral_dropped += early.filtered_counts[1]
+                    line, depth = early.filtered_line, early.filtered_depth
+                else:
+                    off_surface, lateral_dropped = self._surface_lateral(
+                        line, depth, surface_support)
         else:
             if surface_support:
                 off_surface = ln.surface_support_filter(line, depth, self._row_slope,
@@ -1023,12 +1093,13 @@ class DepthEstimator:
         (``unchanged``: the caller knows they are).
         """
         line_int = np.ascontiguousarray(line_int, np.int32)
-        resume = early is not None and early.rows_read > 0 and (unchanged or np.array_equal(
-            line_int[:early.rows_read], early.lines_read[:early.rows_read]))
+        resume = early is not None and early.finish_rows > 0 and (
+            unchanged or np.array_equal(line_int[:early.finish_rows],
+                                        early.lines_read[:early.finish_rows]))
         if resume:
             out_line, out_depth, start = early.out_line, early.out_depth, early.refine_step
         else:
-            if early is not None and early.rows_read > 0:
+            if early is not None and early.finish_rows > 0:
                 # the close changed rows the finish had read (envelope moves, layer
                 # re-decodes, late events): wasted work, so the next scans wait
                 self._refine_early_skips = self.REFINE_EARLY_RETRY_SCANS
@@ -1076,23 +1147,22 @@ class DepthEstimator:
         c = self.config
         return int(c.refine_lateral_px) if c.refine and c.refine_lateral_px > 0 else 0
 
-    def _surface_lateral(self, line, depth, surface_support, out=None, rows=None,
-                         kept=None, row_counts=None):
+    def _surface_lateral(self, line, depth, surface_support, out=None, rows=None):
         """:func:`.lines.surface_lateral_rows` with this estimator's settings (numba)."""
         c = self.config
         return ln.surface_lateral_rows(
             line, depth, self.geometry, self._row_slope, c.surface_support_lines,
             surface_support, self._lateral_px, c.refine_lateral_lines, c.min_depth_m,
-            c.max_depth_m, out=out, rows=rows, kept=kept, row_counts=row_counts)
+            c.max_depth_m, out=out, rows=rows)
 
     def _filter_early(self, early):
         """Filter and average the early rows the finish will not change again.
 
         Into ``early.filtered_line`` / ``filtered_depth`` (the finish's own rows stay as
-        they are, for the close to read), per-row counts in ``early.filter_counts``: the
-        rows the finish made final (with the sub-line fit: its refits around the pixels it
-        flagged run ``3·half + 1`` steps after them, see ``refine_finish_rows``) but the
-        last, whose filter reads the row below.
+        they are, for the close to read), the counts summed in ``early.filtered_counts``:
+        the rows the finish made final (with the sub-line fit: its refits around the
+        pixels it flagged run ``3·half + 1`` steps after them, see
+        ``refine_finish_rows``) but the last, whose filter reads the row below.
         """
         c = self.config
         half = c.refine_half_window
@@ -1102,27 +1172,14 @@ class DepthEstimator:
         if stop <= early.filtered_rows or not (surface_support or self._lateral_px):
             return
         if early.filtered_line is None:
-            shape = early.line_int.shape
-            early.filtered_line = np.empty(shape, np.float32)
-            early.filtered_depth = np.empty(shape, np.float32)
-            early.filter_counts = np.zeros((shape[0], 2), np.int32)
-        self._surface_lateral(early.out_line, early.out_depth, surface_support,
-                              out=(early.filtered_line, early.filtered_depth),
-                              rows=(early.filtered_rows, stop),
-                              row_counts=early.filter_counts)
+            early.filtered_line = np.empty(early.line_int.shape, np.float32)
+            early.filtered_depth = np.empty(early.line_int.shape, np.float32)
+        filtered, dropped = self._surface_lateral(
+            early.out_line, early.out_depth, surface_support,
+            out=(early.filtered_line, early.filtered_depth), rows=(early.filtered_rows, stop))
+        early.filtered_counts = (early.filtered_counts[0] + filtered,
+                                 early.filtered_counts[1] + dropped)
         early.filtered_rows = stop
-
-    def _filtered_early(self, early):
-        """Return the early filtered rows the close copies (``kept``), or None.
-
-        The ``kept`` of :meth:`_surface_lateral`; called when the finish resumed after the
-        early rows: their lines are the close's, and the rows it filtered were final.
-        """
-        if early is None or early.filtered_rows <= 0:
-            return None
-        mask = np.zeros(early.line_int.shape[0], np.uint8)
-        mask[:early.filtered_rows] = 1
-        return (mask, early.filtered_line, early.filtered_depth)
 
     def _finish_early(self, tmap, early, rows):
         """Run the envelope's first pass and the finish over the first ``rows`` early rows.
@@ -1153,29 +1210,67 @@ class DepthEstimator:
                 first_move=early.envelope_count, radius=c.envelope_radius_px,
                 surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())
             early.envelope_rows = envelope_to
+        readable = self._finish_readable(early, rows)
         lag = c.refine_half_window if c.refine else 0
-        step_to = rows if lag else rows - 1
+        step_to = readable if lag else readable - 1
         if step_to <= early.refine_step:
             return
         support = c.min_support if c.outlier_filter else 0
         self._refine_rows(early.line_int, support, early.out_line, early.out_depth,
                           early.refine_step, step_to)
         early.refine_step = step_to
+        early.finish_rows = max(early.finish_rows, readable)
         self._filter_early(early)
 
-    def _early_envelope(self, early, redo, relabelled, read_same):
-        """Return the early envelope pass (``first_pass``) when the close can go on from it.
+    def _finish_readable(self, early, rows):
+        """Return how many of the first ``rows`` early rows the finish may read now.
 
-        None unless no row it read (within the rows the early finish copied) was decoded
-        again, the layer split re-decoded nothing and those lines are bit for bit the same
-        (``read_same``).
+        Rows the envelope will not move at the close: its first pass may still move any
+        pixel from ``envelope_rows`` on and moves the pixels it found early, and each
+        further pass moves pixels within ``envelope_radius_px`` of the last one's, so
+        the finish stays ``(envelope_passes − 1) · radius`` rows above both (a finish that
+        read a row the close then changed is not resumed at all).
         """
-        if not read_same or early.envelope_rows <= 0 or relabelled or not self._gate_valid:
+        c = self.config
+        if not c.envelope:
+            return rows
+        if not self._gate_valid:
+            return 0        # no early envelope: any row may move at the close
+        moved_from = early.envelope_rows
+        if early.envelope_count:
+            moved_from = min(moved_from,
+                             int(early.envelope_moves[:early.envelope_count, 0].min()))
+        return max(min(rows, moved_from - (c.envelope_passes - 1) * c.envelope_radius_px),
+                   0)
+
+    def _early_envelope(self, early, line_int, redo, relabelled, read_same):
+        """Return the early envelope pass (``first_pass``) as far as the close can go on.
+
+        None when the layer split re-decoded pixels (the early pass ran without the near
+        rule) or no early pass ran. Else its rows above the first row it read that
+        changed — decoded again (``redo``: a late event or another field) or with other
+        lines (``read_same`` False: compared row by row) — less ``envelope_radius_px``:
+        their moves (in row order) and suspect flags are kept, the flags of the rows
+        after them cleared.
+        """
+        if early.envelope_rows <= 0 or relabelled or not self._gate_valid:
             return None
-        if redo[:early.rows_read].any():
+        rows = early.envelope_rows
+        read = early.rows_read
+        changed = np.flatnonzero(redo[:read])
+        if not read_same:
+            differ = np.flatnonzero((line_int[:read] != early.lines_read[:read]).any(axis=1))
+            changed = np.concatenate((changed[:1], differ[:1]))
+        if changed.size:
+            rows = min(rows, int(changed.min()) - self.config.envelope_radius_px)
+        if rows <= 0:
             return None
-        return (early.envelope_rows, early.envelope_moves, early.envelope_count,
-                early.envelope_suspects)
+        count = early.envelope_count
+        if rows < early.envelope_rows:
+            count = int(np.searchsorted(early.envelope_moves[:count, 0], rows))
+            if early.envelope_suspects.size:
+                early.envelope_suspects[rows:] = 0
+        return (rows, early.envelope_moves, count, early.envelope_suspects)
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.
