@@ -1054,12 +1054,9 @@ def finalize(line_int, fit, support, min_support, analytic, line_centre, line_fo
                 keep = False
                 dropped += 1
             # as the fused kernel (float32 when analytic): bit for bit the same depths
-            z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
-                                  ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                                  steps, lines_max)
-            keep = keep and z >= min_depth and z <= max_depth
-            out_line[v, u] = ln if keep else np.nan
-            out_depth[v, u] = z if keep else np.nan
+            _write_depth(ln, keep, v, u, analytic, line_centre, inv_focal, alpha, beta,
+                         ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
+                         lines_max, min_depth, max_depth, out_line, out_depth)
     return dropped
 
 
@@ -1291,6 +1288,23 @@ def _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, r
 
 
 @numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
+def _write_depth(ln, keep, v, u, analytic, line_centre, inv_focal, alpha, beta, ray_a,
+                 ray_b, ray_x, ray_y, plane_normal, plane_offset, steps, lines_max,
+                 min_depth, max_depth, out_line, out_depth):
+    """Write pixel (v, u)'s line ``ln`` and its depth, or NaN unless kept and in range.
+
+    The scalar paths' last step (the staged finish, the refits around off pixels).
+    Returns whether the pixel was kept.
+    """
+    z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta, ray_a,
+                          ray_b, ray_x, ray_y, plane_normal, plane_offset, steps, lines_max)
+    keep = keep and z >= min_depth and z <= max_depth
+    out_line[v, u] = ln if keep else np.nan
+    out_depth[v, u] = z if keep else np.nan
+    return keep
+
+
+@numba.njit(cache=True, nogil=True, inline='always', error_model='numpy')
 def _pair_close(a, b, jump):
     """1 when both integer lines are decoded (≥ 0) and within ``jump``, else 0 (int32).
 
@@ -1427,13 +1441,10 @@ def _refit_off_pixel(i, flagged, line, off_mask, run_start, support, half, min_s
         f = _line_fit_at(c, m1, m2, mk, mjk, v - s) if c >= 3 else np.nan
         ln = np.float64(np.float32(f)) if f == f else np.float64(k)
         was = out_depth[v, u] == out_depth[v, u]
-        keep = not (min_support > 0 and support[v, u] < min_support)    # k >= 0
-        z = _triangulate_line(ln, v, u, analytic, line_centre, inv_focal, alpha, beta,
-                              ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                              steps, lines_max)
-        keep = keep and z >= min_depth and z <= max_depth
-        out_line[v, u] = ln if keep else np.nan
-        out_depth[v, u] = z if keep else np.nan
+        keep = _write_depth(ln, not (min_support > 0 and support[v, u] < min_support),
+                            v, u, analytic, line_centre, inv_focal, alpha, beta, ray_a,
+                            ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
+                            lines_max, min_depth, max_depth, out_line, out_depth)  # k >= 0
         valid += (1 if keep else 0) - (1 if was else 0)
         # slide to v + 1: row v − half leaves (once inside the run), row v + 1 + half
         # enters while the run reaches it
