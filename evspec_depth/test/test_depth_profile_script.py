@@ -39,7 +39,7 @@ def test_samples_are_attributed_to_the_function_and_block_that_hold_them():
 def test_without_perf_it_says_why_and_exits_2(monkeypatch, capsys):
     pk = _module()
     monkeypatch.setattr(pk.shutil, 'which', lambda name: None)
-    assert pk.main(['--kernel', 'surface_lateral_rows']) == 2
+    assert pk.main(['--kernel', 'lateral_refine']) == 2
     assert 'perf is not installed' in capsys.readouterr().err
 
 
@@ -57,7 +57,7 @@ def test_a_failing_perf_is_reported_apart_from_the_kernel(tmp_path):
     (fake / 'perf').chmod(0o755)
     env = _env()
     env['PATH'] = f'{fake}{os.pathsep}{env["PATH"]}'
-    run = subprocess.run([sys.executable, str(SCRIPT), '--kernel', 'surface_lateral_rows',
+    run = subprocess.run([sys.executable, str(SCRIPT), '--kernel', 'lateral_refine',
                           '--seconds', '1', '--out', str(tmp_path / 'p')],
                          capture_output=True, text=True, env=env, timeout=240)
     assert run.returncode == 3, run.stderr[-2000:]
@@ -71,15 +71,15 @@ def test_a_kernel_profile_names_the_kernel_as_the_hot_function(tmp_path):
     problem = pk.perf_problem()
     if problem:
         pytest.skip(problem)
-    run = subprocess.run([sys.executable, str(SCRIPT), '--kernel', 'surface_lateral_rows',
+    run = subprocess.run([sys.executable, str(SCRIPT), '--kernel', 'lateral_refine',
                           '--seconds', '1', '--top', '3', '--out', str(tmp_path / 'p')],
                          capture_output=True, text=True, env=_env(), timeout=240)
     if run.returncode == 3 and 'Traceback' not in run.stderr:
         pytest.skip('perf cannot record here: ' + run.stderr.strip()[-300:])
     assert run.returncode == 0, run.stderr[-2000:]
     payload = json.loads(run.stdout)
-    assert payload['kernel'] == 'surface_lateral_rows' and payload['calls'] > 0
+    assert payload['kernel'] == 'lateral_refine' and payload['calls'] > 0
     assert payload['samples_in_numba_code'] > 0
-    assert payload['functions'][0]['function'] == 'surface_lateral_rows'
+    assert payload['functions'][0]['function'] == 'lateral_refine'
     assert payload['functions'][0]['share'] > 0.5
     assert len(payload['hot_blocks']) == 3

@@ -855,54 +855,29 @@ def support_count(line, jump, out):
 
 
 @_jit
-def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, surface_tol,
-                         min_support, half, tolerance, analytic, line_centre, line_focal,
-                         alpha, beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset,
-                         steps, min_depth, max_depth, row_from, row_to):
-    """Run the surface-support filter, then the row mean, over rows ``[row_from, row_to)``.
+def surface_support_rows(src_line, src_depth, dst_line, dst_depth, row_slope, tolerance,
+                         min_support, row_from, row_to, in_place):
+    """Drop pixels with fewer than ``min_support`` 8-neighbours on their own surface.
 
-    Per row ``v``: (1, when ``min_support`` > 0) drop pixels with fewer than
-    ``min_support`` 8-neighbours on their own surface — a neighbour ``dv`` rows below
-    counts when its line is within ``surface_tol`` of ``ℓ + dv · row_slope`` (the line it
-    would show at the pixel's depth, to first order; ``row_slope`` (H, W) float32 [lines
-    per row], the column step is < 0.03 lines and left out), every pixel tested on the
-    unfiltered lines; (2, when ``half`` > 0) the mean of each kept pixel's line and its
-    row neighbours' within ``half`` columns and ``tolerance`` lines, ``ℓ + Σ (ℓ_j − ℓ) /
-    (n + 1)`` in float32, the differences summed from the leftmost column to the
-    rightmost, and its depth as the finish triangulates (float32 when analytic); a pixel
-    whose new depth leaves ``[min_depth, max_depth]`` is dropped.
-
-    ``src_*`` (H, W) float32 [lines, m], NaN = none: the finish's output; ``dst_*``: where
-    the rows go — the same arrays (in place; then ``row_from`` must be 0: a row is
-    written once the rows below it are read) or others. Three unfiltered rows of lines
-    ride in a ring, ``inf`` for none and in the pads (a missing neighbour is infinitely
+    Over rows ``[row_from, row_to)``. A neighbour ``dv`` rows below counts when its line
+    is within ``tolerance`` of ``ℓ + dv · row_slope`` (the line it would show at the
+    pixel's depth, to first order; ``row_slope`` (H, W) float32 [lines per row], the
+    column step is < 0.03 lines and left out), every pixel tested on the unfiltered
+    lines. ``src_*`` (H, W) float32 [lines, m], NaN = none; ``dst_*``: where the rows go —
+    the same arrays (``in_place``: only the dropped pixels are written; then
+    ``row_from`` must be 0, a row is written once the row below it is read) or others
+    (the rows are copied, the dropped pixels NaN). Three unfiltered rows of lines ride in
+    a local ring, ``inf`` for none and in the pads (a missing neighbour is infinitely
     far: with one neighbour needed the nearest of the eight decides — min and compare,
-    vectorised); the mean's row buffers are local (LLVM vectorises the loops only over
-    arrays it knows apart). Returns ``(filtered, dropped)`` over the rows. Numpy twins:
-    :func:`..lines.surface_support_filter`, :func:`..lines.lateral_refine`.
+    vectorised). Returns the pixels dropped. Numpy twin:
+    :func:`..lines.surface_support_filter`.
     """
     height, width = src_line.shape
     inf32 = np.float32(np.inf)
     nan32 = np.float32(np.nan)
-    zero32 = np.float32(0.0)
-    one32 = np.float32(1.0)
-    tol_surface = np.float32(surface_tol)
     tol = np.float32(tolerance)
-    inv_focal = 1.0 / line_focal
-    lines_max = plane_offset.size - 1
-    centre32 = np.float32(line_centre)
-    inv_focal32 = np.float32(inv_focal)
-    alpha32 = np.float32(alpha)
-    beta32 = np.float32(beta)
-    min_d32 = _float32_at_least(min_depth)
-    max_d32 = _float32_at_most(max_depth)
     ring = np.full((3, width + 2), inf32)
-    weak_row = np.zeros(width, np.bool_)
-    padded = np.full(width + 2 * half, nan32)
-    total = np.empty(width, np.float32)
-    count = np.empty(width, np.float32)
-    mean = np.empty(width, np.float32)
-    centre = padded[half:half + width]
+    weak_row = np.empty(width, np.bool_)
     for dv in (-1, 0):
         j = row_from + dv
         if 0 <= j < height:
@@ -910,8 +885,7 @@ def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, su
             for u in range(width):
                 k = src_line[j, u]
                 slot[u + 1] = k if k == k else inf32
-    filtered = 0
-    dropped = 0
+    rejected = 0
     for v in range(row_from, row_to):
         above = ring[(v + 2) % 3]
         here = ring[v % 3]
@@ -923,104 +897,129 @@ def surface_lateral_rows(src_line, src_depth, dst_line, dst_depth, row_slope, su
                 below[u + 1] = k if k == k else inf32
         else:
             below[:] = inf32
-        # 1. surface support (on the unfiltered rows of the ring)
-        row_filtered = 0
-        if min_support > 0:
-            slope = row_slope[v]
-            if min_support == 1:
-                for u in range(width):
-                    k = here[u + 1]
-                    up = k - slope[u]
-                    down = k + slope[u]
-                    nearest = min(abs(above[u] - up), abs(above[u + 1] - up),
-                                  abs(above[u + 2] - up), abs(here[u] - k),
-                                  abs(here[u + 2] - k), abs(below[u] - down),
-                                  abs(below[u + 1] - down), abs(below[u + 2] - down))
-                    weak = (k < inf32) & ~(nearest <= tol_surface)
-                    weak_row[u] = weak
-                    row_filtered += np.int32(weak)
-            else:
-                for u in range(width):
-                    k = here[u + 1]
-                    up = k - slope[u]
-                    down = k + slope[u]
-                    n = (np.int32(abs(above[u] - up) <= tol_surface)
-                         + np.int32(abs(above[u + 1] - up) <= tol_surface)
-                         + np.int32(abs(above[u + 2] - up) <= tol_surface)
-                         + np.int32(abs(here[u] - k) <= tol_surface)
-                         + np.int32(abs(here[u + 2] - k) <= tol_surface)
-                         + np.int32(abs(below[u] - down) <= tol_surface)
-                         + np.int32(abs(below[u + 1] - down) <= tol_surface)
-                         + np.int32(abs(below[u + 2] - down) <= tol_surface))
-                    weak = (k < inf32) & (n < min_support)
-                    weak_row[u] = weak
-                    row_filtered += np.int32(weak)
-        row_dropped = 0
-        if half <= 0:
+        slope = row_slope[v]
+        row_rejected = 0
+        if min_support == 1:
+            for u in range(width):
+                k = here[u + 1]
+                up = k - slope[u]
+                down = k + slope[u]
+                nearest = min(abs(above[u] - up), abs(above[u + 1] - up),
+                              abs(above[u + 2] - up), abs(here[u] - k), abs(here[u + 2] - k),
+                              abs(below[u] - down), abs(below[u + 1] - down),
+                              abs(below[u + 2] - down))
+                weak = (k < inf32) & ~(nearest <= tol)
+                weak_row[u] = weak
+                row_rejected += np.int32(weak)
+        else:
+            for u in range(width):
+                k = here[u + 1]
+                up = k - slope[u]
+                down = k + slope[u]
+                n = (np.int32(abs(above[u] - up) <= tol)
+                     + np.int32(abs(above[u + 1] - up) <= tol)
+                     + np.int32(abs(above[u + 2] - up) <= tol)
+                     + np.int32(abs(here[u] - k) <= tol) + np.int32(abs(here[u + 2] - k) <= tol)
+                     + np.int32(abs(below[u] - down) <= tol)
+                     + np.int32(abs(below[u + 1] - down) <= tol)
+                     + np.int32(abs(below[u + 2] - down) <= tol))
+                weak = (k < inf32) & (n < min_support)
+                weak_row[u] = weak
+                row_rejected += np.int32(weak)
+        if not in_place:
             for u in range(width):
                 dst_line[v, u] = src_line[v, u]
                 dst_depth[v, u] = src_depth[v, u]
-            for u in range(width if row_filtered else 0):     # rare: scalar
-                if weak_row[u]:
-                    dst_line[v, u] = nan32
-                    dst_depth[v, u] = nan32
+        for u in range(width if row_rejected else 0):     # rare: scalar
+            if weak_row[u]:
+                dst_line[v, u] = nan32
+                dst_depth[v, u] = nan32
+        rejected += row_rejected
+    return rejected
+
+
+@_jit
+def lateral_refine(line, depth, half, tolerance, analytic, line_centre, line_focal, alpha,
+                   beta, ray_a, ray_b, ray_x, ray_y, plane_normal, plane_offset, steps,
+                   min_depth, max_depth, row_from, row_to):
+    """Mean of each pixel's line and its row neighbours' on its surface; depth again.
+
+    Over rows ``[row_from, row_to)``. The neighbours within ``half`` columns whose line is
+    within ``tolerance`` of the pixel's ``ℓ``: ``ℓ + Σ (ℓ_j − ℓ) / (n + 1)`` in float32,
+    the differences summed from the leftmost column to the rightmost; the depth of the
+    mean as the finish triangulates (float32 when analytic). ``line`` / ``depth`` (H, W)
+    float32, NaN = none, changed in place (each row reads only its own lines, before the
+    pass). The row buffers are local: LLVM vectorises the loops only over arrays it knows
+    apart. Returns the pixels whose new depth leaves ``[min_depth, max_depth]``
+    (dropped). Numpy twin: :func:`..lines.lateral_refine`.
+    """
+    width = line.shape[1]
+    nan32 = np.float32(np.nan)
+    zero32 = np.float32(0.0)
+    one32 = np.float32(1.0)
+    tol = np.float32(tolerance)
+    inv_focal = 1.0 / line_focal
+    lines_max = plane_offset.size - 1
+    centre32 = np.float32(line_centre)
+    inv_focal32 = np.float32(inv_focal)
+    alpha32 = np.float32(alpha)
+    beta32 = np.float32(beta)
+    min_d32 = _float32_at_least(min_depth)
+    max_d32 = _float32_at_most(max_depth)
+    padded = np.full(width + 2 * half, nan32)
+    total = np.empty(width, np.float32)
+    count = np.empty(width, np.float32)
+    mean = np.empty(width, np.float32)
+    centre = padded[half:half + width]
+    dropped = 0
+    for v in range(row_from, row_to):
+        row = line[v]
+        for u in range(width):
+            k = row[u]
+            centre[u] = k
+            total[u] = zero32
+            count[u] = one32 if k == k else zero32
+        for du in range(-half, half + 1):
+            if du == 0:
+                continue
+            # a view per offset: indices from 0 up, so no negative-index wraparound
+            # select blocks the vector loop
+            side = padded[half + du:half + du + width]
+            for u in range(width):
+                d = side[u] - centre[u]
+                near = abs(d) <= tol
+                total[u] += d if near else zero32
+                count[u] += one32 if near else zero32
+        for u in range(width):
+            mean[u] = centre[u] + total[u] / count[u]
+        row_dropped = 0
+        if analytic:
+            depth_row = depth[v]
+            ray_a_row = ray_a[v]
+            ray_b_row = ray_b[v]
+            for u in range(width):
+                ln = mean[u]
+                has = ln == ln
+                z = _depth_of_line(ln, ray_a_row[u], ray_b_row[u], centre32, inv_focal32,
+                                   alpha32, beta32)
+                keep = has & (z >= min_d32) & (z <= max_d32)
+                row_dropped += np.int32(has & ~keep)
+                row[u] = ln if keep else nan32
+                depth_row[u] = z if keep else nan32
         else:
-            # 2. the row mean of the filtered row
-            src_row = src_line[v]
             for u in range(width):
-                k = src_row[u]
-                centre[u] = k
-                total[u] = zero32
-                count[u] = one32 if k == k else zero32
-            for u in range(width if row_filtered else 0):     # rare: scalar
-                if weak_row[u]:
-                    centre[u] = nan32
-                    count[u] = zero32
-            for du in range(-half, half + 1):
-                if du == 0:
+                ln = mean[u]
+                if not ln == ln:
                     continue
-                # a view per offset: indices from 0 up, so no negative-index wraparound
-                # select blocks the vector loop
-                side = padded[half + du:half + du + width]
-                for u in range(width):
-                    d = side[u] - centre[u]
-                    near = abs(d) <= tol
-                    total[u] += d if near else zero32
-                    count[u] += one32 if near else zero32
-            for u in range(width):
-                mean[u] = centre[u] + total[u] / count[u]
-            line_out = dst_line[v]
-            depth_out = dst_depth[v]
-            if analytic:
-                ray_a_row = ray_a[v]
-                ray_b_row = ray_b[v]
-                for u in range(width):
-                    ln = mean[u]
-                    has = ln == ln
-                    z = _depth_of_line(ln, ray_a_row[u], ray_b_row[u], centre32,
-                                       inv_focal32, alpha32, beta32)
-                    keep = has & (z >= min_d32) & (z <= max_d32)
-                    row_dropped += np.int32(has & ~keep)
-                    line_out[u] = ln if keep else nan32
-                    depth_out[u] = z if keep else nan32
-            else:
-                for u in range(width):
-                    ln = mean[u]
-                    if not ln == ln:
-                        line_out[u] = nan32
-                        depth_out[u] = nan32
-                        continue
-                    z = _triangulate_line(np.float64(ln), v, u, False, line_centre,
-                                          inv_focal, alpha, beta, ray_a, ray_b, ray_x,
-                                          ray_y, plane_normal, plane_offset, steps,
-                                          lines_max)
-                    keep = z >= min_depth and z <= max_depth
-                    row_dropped += 0 if keep else 1
-                    line_out[u] = ln if keep else nan32
-                    depth_out[u] = np.float32(z) if keep else nan32
-        filtered += row_filtered
+                z = _triangulate_line(np.float64(ln), v, u, False, line_centre, inv_focal,
+                                      alpha, beta, ray_a, ray_b, ray_x, ray_y,
+                                      plane_normal, plane_offset, steps, lines_max)
+                keep = z >= min_depth and z <= max_depth
+                row_dropped += 0 if keep else 1
+                line[v, u] = ln if keep else nan32
+                depth[v, u] = np.float32(z) if keep else nan32
         dropped += row_dropped
-    return filtered, dropped
+    return dropped
 
 
 @_jit

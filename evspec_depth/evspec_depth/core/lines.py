@@ -352,8 +352,8 @@ def lateral_refine(line, depth, geometry, half_px, tolerance_lines, min_depth_m,
     ``[min_depth_m, max_depth_m]`` is dropped (NaN). Returns the pixels dropped.
     """
     if resolve_backend(backend) == 'numba':
-        return surface_lateral_rows(line, depth, geometry, None, 0.0, 0, half_px,
-                                    tolerance_lines, min_depth_m, max_depth_m)[1]
+        return _lateral_rows(line, depth, geometry, half_px, tolerance_lines, min_depth_m,
+                             max_depth_m, 0, line.shape[0])
     width = line.shape[1]
     tol = np.float32(tolerance_lines)
     padded = np.pad(line, ((0, 0), (half_px, half_px)), constant_values=np.nan)
@@ -391,8 +391,9 @@ def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
     lines. Returns the number of pixels dropped.
     """
     if resolve_backend(backend) == 'numba':
-        return surface_lateral_rows(line, depth, None, row_slope, tolerance_lines,
-                                    min_support, 0, 0.0, 0.0, 0.0)[0]
+        return int(numba_kernels().surface_support_rows(
+            line, depth, line, depth, row_slope, float(tolerance_lines), int(min_support), 0,
+            line.shape[0], True))
     tol = np.float32(tolerance_lines)
     height, width = line.shape
     padded = np.pad(line, 1, constant_values=np.nan)
@@ -410,35 +411,44 @@ def surface_support_filter(line, depth, row_slope, tolerance_lines, min_support,
     return int(np.count_nonzero(weak))
 
 
-_NO_RAYS = np.zeros((0, 0), np.float32)
-# the triangulation's arguments where no row mean runs (typed as a geometry's: one kernel)
-_NO_GEOMETRY = (False, 0.0, 1.0, 0.0, 0.0, _NO_RAYS, _NO_RAYS, _NO_RAYS, _NO_RAYS,
-                np.zeros((2, 3)), np.zeros(2), 1)
+def _lateral_rows(line, depth, geometry, half_px, tolerance_lines, min_depth_m, max_depth_m,
+                  first, stop):
+    g = geometry
+    return int(numba_kernels().lateral_refine(
+        line, depth, int(half_px), float(tolerance_lines), bool(g.analytic), g.line_centre,
+        g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a, g.ray_b, g.ray_x, g.ray_y,
+        g.plane_normal, g.plane_offset, g.plane_table_steps, float(min_depth_m),
+        float(max_depth_m), int(first), int(stop)))
 
 
 def surface_lateral_rows(line, depth, geometry, row_slope, surface_tolerance_lines,
                          min_support, half_px, tolerance_lines, min_depth_m, max_depth_m,
                          out=None, rows=None):
-    """:func:`surface_support_filter` then :func:`lateral_refine` in one row loop (numba).
+    """:func:`surface_support_filter` then :func:`lateral_refine` over rows (numba).
 
     The same pixels and counts as the two numpy functions one after the other
     (``min_support`` 0: no filter, ``row_slope`` may be None; ``half_px`` 0: no mean,
     ``geometry`` may be None). ``out``: ``(line, depth)`` (H, W) float32 the rows go to
     (default in place); ``rows``: ``(first, stop)`` (default all; a first row > 0 only
-    into ``out``: the filter reads the unfiltered row above). Returns ``(filtered,
-    dropped by the mean)`` in those rows.
+    into ``out``: the filter reads the unfiltered row above). Two row loops, the filter's
+    then the mean's (one loop doing both ran 1.07–1.29× slower: more arrays streamed at
+    once). Returns ``(filtered, dropped by the mean)`` in those rows.
     """
     dst_line, dst_depth = (line, depth) if out is None else out
     first, stop = (0, line.shape[0]) if rows is None else rows
-    if first > 0 and dst_line is line:
+    in_place = dst_line is line
+    if first > 0 and in_place:
         raise ValueError('in place, the rows must start at row 0')
-    g = geometry
-    triangulation = _NO_GEOMETRY if g is None else (
-        bool(g.analytic), g.line_centre, g.line_focal, g.coef_alpha, g.coef_beta, g.ray_a,
-        g.ray_b, g.ray_x, g.ray_y, g.plane_normal, g.plane_offset, g.plane_table_steps)
-    filtered, dropped = numba_kernels().surface_lateral_rows(
-        line, depth, dst_line, dst_depth, _NO_RAYS if row_slope is None else row_slope,
-        float(surface_tolerance_lines), int(min_support), int(half_px),
-        float(tolerance_lines), *triangulation, float(min_depth_m), float(max_depth_m),
-        int(first), int(stop))
-    return int(filtered), int(dropped)
+    filtered = 0
+    if min_support > 0:
+        filtered = int(numba_kernels().surface_support_rows(
+            line, depth, dst_line, dst_depth, row_slope, float(surface_tolerance_lines),
+            int(min_support), int(first), int(stop), in_place))
+    elif not in_place:
+        dst_line[first:stop] = line[first:stop]
+        dst_depth[first:stop] = depth[first:stop]
+    dropped = 0
+    if half_px > 0:
+        dropped = _lateral_rows(dst_line, dst_depth, geometry, half_px, tolerance_lines,
+                                min_depth_m, max_depth_m, first, stop)
+    return filtered, dropped
