@@ -291,7 +291,30 @@ def test_rows_quiet_after_their_surface_swept_past_are_decoded_before_the_depth_
     est = DepthEstimator(calib)
     reference = est.depth_from_events(events, origin)
     quiet = _partial(est, events, origin)
+    # every row fell quiet before the scan's end: all decoded early, the last band with
+    # the whole field, which the close takes instead of resolving its own
+    assert quiet.early.rows == est.geometry.height and quiet.early.whole_field is not None
+    resolved = []
+    field_of = DepthEstimator.latency_field
+    monkeypatch.setattr(DepthEstimator, 'latency_field',
+                        lambda self, *a, **k: resolved.append(1) or field_of(self, *a, **k))
     _assert_same(est.depth_from_partial(quiet), reference)
+    assert resolved == []
+    # a late event changes a voted pixel's votes: the close resolves the field again
+    late_partial = _partial(est, events, origin)
+    first = late_partial.time_us
+    v, u = np.argwhere(np.isfinite(first))[len(np.argwhere(np.isfinite(first))) // 3]
+    u -= u % est.config.latency_step                       # a voting pixel
+    if not np.isfinite(first[v, u]):
+        pytest.skip('no time at the voting pixel')
+    late = events[:1].copy()
+    late['x'], late['y'], late['p'], late['t'] = u, v, 1, origin + int(first[v, u]) - 7
+    late_partial.add(late)
+    resolved.clear()
+    with_late = est.depth_from_partial(late_partial)
+    assert resolved == [1]
+    _assert_same(with_late, est.depth_from_events(np.concatenate([events, late]), origin))
+    monkeypatch.setattr(DepthEstimator, 'latency_field', field_of)
     monkeypatch.setattr(DepthEstimator, 'ROW_QUIET_US', 0.0)
     ranged = _partial(est, events, origin)
     _assert_same(est.depth_from_partial(ranged), reference)

@@ -372,6 +372,7 @@ class EarlyDecode:
         self.filtered_line = None
         self.filtered_depth = None
         self.filtered_counts = (0, 0)
+        self.whole_field = None
 
     @property
     def rows(self):
@@ -685,7 +686,9 @@ class DepthEstimator:
             early = None
         ms = {}
         t = time.perf_counter()
-        field_ = self.latency_field(tmap, time_offset_us, power, votes)
+        field_ = self._whole_field_early(early, votes, time_offset_us)
+        if field_ is None:
+            field_ = self.latency_field(tmap, time_offset_us, power, votes)
         ms['latency'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
         self._gate_valid = False
@@ -820,6 +823,21 @@ class DepthEstimator:
                            early_envelope_rows=envelope_early,
                            early_filtered_rows=filtered_early)
 
+    @staticmethod
+    def _whole_field_early(early, votes, time_offset_us):
+        """Return the whole field an early decode resolved, if it is the close's (or None).
+
+        It is when its votes equal the close's bit for bit (no event changed a voted
+        pixel since) and the close resolves at no time offset (the early prior's power
+        was checked with the early decode).
+        """
+        if early is None or early.whole_field is None or votes is None \
+                or time_offset_us != 0.0:
+            return None
+        field_, seen = early.whole_field
+        same = all(np.array_equal(a, b) for a, b in zip(votes, seen))
+        return field_ if same else None
+
     def _decode_in_kernel(self, field_, prior):
         """Tell whether :meth:`_decode` runs the numba kernel (else the numpy path)."""
         correct = field_.corrects_distance
@@ -933,18 +951,29 @@ class DepthEstimator:
                 or (partial.block, partial.row_step) != (c.latency_block_px, c.latency_step):
             return
         start = early.frontier if early is not None else 0
-        settled_block_rows = partial.voted_rows // c.latency_block_px \
-            - self.EARLY_MARGIN_BLOCK_ROWS
-        limit = int(np.searchsorted(self._row_taps[1], settled_block_rows, side='left'))
-        if limit - start < self.EARLY_BAND_ROWS:
+        height = self.geometry.height
+        # every row voted (all quiet before the close): the rest in one band, with the
+        # whole field — the close's own unless a later event changes the votes
+        complete = partial.voted_rows >= height
+        if complete:
+            limit = height
+        else:
+            settled_block_rows = partial.voted_rows // c.latency_block_px \
+                - self.EARLY_MARGIN_BLOCK_ROWS
+            limit = int(np.searchsorted(self._row_taps[1], settled_block_rows, side='left'))
+        if limit - start < (1 if complete else self.EARLY_BAND_ROWS):
             return
         t0 = time.perf_counter()
         prior = self.prior            # full power: the close drops the rows at another
-        first_tap = int(self._row_taps[0][start])
-        window = (max(first_tap - self.EARLY_CONTEXT_BLOCK_ROWS, 0),
-                  partial.voted_rows // c.latency_block_px)
-        field_ = self.latency_field(partial.time_us, 0.0, 1.0, partial.votes_so_far,
-                                    block_rows=window)
+        if complete:
+            window = (0, self.block_model.shape[0])
+            field_ = self.latency_field(partial.time_us, 0.0, 1.0, partial.votes_so_far)
+        else:
+            first_tap = int(self._row_taps[0][start])
+            window = (max(first_tap - self.EARLY_CONTEXT_BLOCK_ROWS, 0),
+                      partial.voted_rows // c.latency_block_px)
+            field_ = self.latency_field(partial.time_us, 0.0, 1.0, partial.votes_so_far,
+                                        block_rows=window)
         if not self._decode_in_kernel(field_, prior):
             return
         if early is None:
@@ -962,6 +991,8 @@ class DepthEstimator:
                             None if inverse is None else inverse.copy()))
         early.band_of_row[start:limit] = len(early.bands) - 1
         early.frontier = limit
+        if complete:
+            early.whole_field = (field_, tuple(np.copy(v) for v in partial.votes_so_far))
         self._scratch_owner = early
         if self.refine_while_arriving and not early.finish_blocked:
             self._finish_early(partial.time_us, early, limit)
