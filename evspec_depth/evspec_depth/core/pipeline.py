@@ -345,6 +345,9 @@ class EarlyDecode:
     surface-support filter and the row mean follow the finish (rows ``< filtered_rows``,
     into ``filtered_line`` / ``filtered_depth``, the pixels they dropped in
     ``filtered_counts``): a close that resumed the finish goes on after them there.
+    ``whole_field``: ``(field, votes)`` of the last band when every row was voted before
+    the close (the whole field and the votes it was resolved from, copied), which the
+    close takes when its votes are still the same bit for bit.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
