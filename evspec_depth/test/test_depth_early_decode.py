@@ -294,12 +294,14 @@ def test_rows_quiet_after_their_surface_swept_past_are_decoded_before_the_depth_
     # every row fell quiet before the scan's end: all decoded early, the last band with
     # the whole field, which the close takes instead of resolving its own
     assert quiet.early.rows == est.geometry.height and quiet.early.whole_field is not None
-    resolved = []
-    field_of = DepthEstimator.latency_field
+    resolved, split = [], []
+    field_of, layer_of = DepthEstimator.latency_field, DepthEstimator._layer
     monkeypatch.setattr(DepthEstimator, 'latency_field',
                         lambda self, *a, **k: resolved.append(1) or field_of(self, *a, **k))
+    monkeypatch.setattr(DepthEstimator, '_layer',
+                        lambda self, *a, **k: split.append(1) or layer_of(self, *a, **k))
     _assert_same(est.depth_from_partial(quiet), reference)
-    assert resolved == []
+    assert resolved == [] and split == []       # and the early layer split of every row
     # a late event changes a voted pixel's votes: the close resolves the field again
     late_partial = _partial(est, events, origin)
     first = late_partial.time_us
@@ -311,10 +313,17 @@ def test_rows_quiet_after_their_surface_swept_past_are_decoded_before_the_depth_
     late['x'], late['y'], late['p'], late['t'] = u, v, 1, origin + int(first[v, u]) - 7
     late_partial.add(late)
     resolved.clear()
+    split.clear()
     with_late = est.depth_from_partial(late_partial)
-    assert resolved == [1]
+    assert resolved == [1] and split == [1]
     _assert_same(with_late, est.depth_from_events(np.concatenate([events, late]), origin))
     monkeypatch.setattr(DepthEstimator, 'latency_field', field_of)
+    monkeypatch.setattr(DepthEstimator, '_layer', layer_of)
+    # a layered scene (the branch at 1 m, rows full of the wall's events): the same
+    _, branch, branch_origin, _ = simulate(calib, 'branch', 1.0, 2, 0)[1]
+    layered = _partial(est, branch, branch_origin)
+    assert layered.early.whole_layer is not None and layered.early.whole_layer.count > 0
+    _assert_same(est.depth_from_partial(layered), est.depth_from_events(branch, branch_origin))
     monkeypatch.setattr(DepthEstimator, 'ROW_QUIET_US', 0.0)
     ranged = _partial(est, events, origin)
     _assert_same(est.depth_from_partial(ranged), reference)

@@ -347,7 +347,9 @@ class EarlyDecode:
     ``filtered_counts``): a close that resumed the finish goes on after them there.
     ``whole_field``: ``(field, votes)`` of the last band when every row was voted before
     the close (the whole field and the votes it was resolved from, copied), which the
-    close takes when its votes are still the same bit for bit.
+    close takes when its votes are still the same bit for bit; ``whole_layer``: the layer
+    split of every row's early depths then, which it takes when it decodes no row again
+    and the floor moves no pixel.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
@@ -376,6 +378,7 @@ class EarlyDecode:
         self.filtered_depth = None
         self.filtered_counts = (0, 0)
         self.whole_field = None
+        self.whole_layer = None
 
     @property
     def rows(self):
@@ -706,6 +709,8 @@ class DepthEstimator:
                                                       field_.inverse_reflectance, prior,
                                                       self.backend)
         floor_moved = self._enforce_floor(tmap, line_int, resid, depth0, prior)
+        # nothing decoded or moved at the close: the lines and depths are the early ones
+        as_early = early is not None and floor_moved == 0 and not redo.any()
         if early is not None:
             floor_moved += int(early.floor_moved[redo == 0].sum())
         ms['decode'] = 1e3 * (time.perf_counter() - t)
@@ -714,9 +719,9 @@ class DepthEstimator:
         layer_pixels = None     # the pixels the layer decoded again: the envelope's near rule
         near = c.envelope and c.envelope_near
         if c.layer_split:
-            layer = lf.estimate_layer(tmap, depth0, g, self.block_model, prior,
-                                      c.latency_block_px, backend=self.backend,
-                                      surfaces=c.layer_surfaces, extend=c.layer_extend)
+            layer = early.whole_layer if as_early else None
+            if layer is None:
+                layer = self._layer(tmap, depth0, prior)
             layer_blocks = layer.count
             if layer_blocks:
                 if near and fast:
@@ -825,6 +830,13 @@ class DepthEstimator:
                            early_refined_rows=refined_early,
                            early_envelope_rows=envelope_early,
                            early_filtered_rows=filtered_early)
+
+    def _layer(self, tmap, depth0, prior):
+        """Return the layer split's :class:`.latency_field.LayerField` of these depths."""
+        c = self.config
+        return lf.estimate_layer(tmap, depth0, self.geometry, self.block_model, prior,
+                                 c.latency_block_px, backend=self.backend,
+                                 surfaces=c.layer_surfaces, extend=c.layer_extend)
 
     @staticmethod
     def _whole_field_early(early, votes, time_offset_us):
@@ -996,6 +1008,10 @@ class DepthEstimator:
         early.frontier = limit
         if complete:
             early.whole_field = (field_, tuple(np.copy(v) for v in partial.votes_so_far))
+            if c.layer_split:
+                # of every row's early depths: the close's when it decodes and moves none
+                early.whole_layer = self._layer(partial.time_us, self._buffers()['depth0'],
+                                                prior)
         self._scratch_owner = early
         if self.refine_while_arriving and not early.finish_blocked:
             self._finish_early(partial.time_us, early, limit)
