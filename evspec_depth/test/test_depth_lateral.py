@@ -183,3 +183,9 @@ def test_the_filter_and_the_mean_in_one_row_loop_in_parts_give_the_twins_result(
     np.testing.assert_array_equal(out[1], whole[1])
     with pytest.raises(ValueError, match='row 0'):
         ln.surface_lateral_rows(line, depth, *args, rows=(10, 20))
+    # the numpy path: the twins in turn, the whole image in place only
+    twins = (line.copy(), depth.copy())
+    assert ln.surface_lateral_rows(*twins, *args, backend='numpy') == want
+    np.testing.assert_array_equal(twins[0], want_line)
+    with pytest.raises(ValueError, match='whole image'):
+        ln.surface_lateral_rows(line, depth, *args, rows=(0, 20), backend='numpy')

@@ -423,17 +423,25 @@ def _lateral_rows(line, depth, geometry, half_px, tolerance_lines, min_depth_m, 
 
 def surface_lateral_rows(line, depth, geometry, row_slope, surface_tolerance_lines,
                          min_support, half_px, tolerance_lines, min_depth_m, max_depth_m,
-                         out=None, rows=None):
-    """:func:`surface_support_filter` then :func:`lateral_refine` over rows (numba).
+                         out=None, rows=None, backend=None):
+    """:func:`surface_support_filter` then :func:`lateral_refine`, over rows with numba.
 
-    The same pixels and counts as the two numpy functions one after the other
-    (``min_support`` 0: no filter, ``row_slope`` may be None; ``half_px`` 0: no mean,
-    ``geometry`` may be None). ``out``: ``(line, depth)`` (H, W) float32 the rows go to
-    (default in place); ``rows``: ``(first, stop)`` (default all; a first row > 0 only
-    into ``out``: the filter reads the unfiltered row above). Two row loops, the filter's
-    then the mean's (one loop doing both ran 1.07–1.29× slower: more arrays streamed at
-    once). Returns ``(filtered, dropped by the mean)`` in those rows.
+    The same pixels and counts as the two functions one after the other (``min_support``
+    0: no filter, ``row_slope`` may be None; ``half_px`` 0: no mean, ``geometry`` may be
+    None). ``out``: ``(line, depth)`` (H, W) float32 the rows go to (default in place);
+    ``rows``: ``(first, stop)`` (default all; a first row > 0 only into ``out``: the
+    filter reads the unfiltered row above) — both numba only. Two row loops, the
+    filter's then the mean's (one loop doing both ran 1.07–1.29× slower: more arrays
+    streamed at once). Returns ``(filtered, dropped by the mean)`` in those rows.
     """
+    if resolve_backend(backend) != 'numba':
+        if out is not None or rows is not None:
+            raise ValueError('the numpy path filters the whole image in place')
+        filtered = surface_support_filter(line, depth, row_slope, surface_tolerance_lines,
+                                          min_support, 'numpy') if min_support > 0 else 0
+        dropped = lateral_refine(line, depth, geometry, half_px, tolerance_lines,
+                                 min_depth_m, max_depth_m, 'numpy') if half_px > 0 else 0
+        return filtered, dropped
     dst_line, dst_depth = (line, depth) if out is None else out
     first, stop = (0, line.shape[0]) if rows is None else rows
     in_place = dst_line is line

@@ -413,8 +413,9 @@ class DepthEstimator:
         self._scratch = None
         self._monotone = se.line_depth_monotonicity(self.geometry)
         self._row_slope = ln.line_row_slope(self.geometry)
-        self.row_complete_us = self._row_completion_us()
-        self.row_open_us = self._row_open_us()
+        lines_of_rows = self._row_line_range()
+        self.row_complete_us = self._row_completion_us(lines_of_rows)
+        self.row_open_us = self._row_open_us(lines_of_rows)
         # each pixel row's two block-row taps of the bilinear field (the decode's rule)
         taps = lf._upsample_taps(self.geometry.height, c.latency_block_px,
                                  self.block_model.shape[0])
@@ -430,9 +431,10 @@ class DepthEstimator:
     """Quiet time after which a row with events is taken as complete [µs] (0 = only by
     the depth range, :attr:`row_complete_us`): a surface 1.6 ms behind its row's others —
     0.4 m in front of a wall at 1 m — still comes in time (:meth:`PartialTimeMap.add`).
-    Plane at 0.6 m / 1 m: 440 / 456 rows decoded early instead of 328, the close 0.62 /
-    0.58 of its time; the statue, the wires and the branch 0.93–1.01 (their envelope
-    moves keep the finish for the close); doc/measurements.md, "Session 26"."""
+    Plane at 0.6 m / 1 m: every row decoded early instead of 328, the close 0.27 / 0.24
+    of its time (with the whole-field band); the statue, the wires and the branch
+    0.76–0.99 (their envelope moves keep the finish for the close) for 2–6 ms more work
+    per scan while it arrives; doc/measurements.md, "Session 26"."""
 
     ROW_QUIET_PIXELS = 0.9
     """Fraction of a row's pixels with events before it can be taken as complete: a row
@@ -443,44 +445,54 @@ class DepthEstimator:
     """Latency allowed after a row's last possible line before its votes are counted [µs]
     (a later event still counts: it updates the row's votes on the spot)."""
 
-    def _row_open_us(self):
-        """Per row, the earliest time any depth in range can light it [µs] (H,) float32.
+    def _row_line_range(self):
+        """Per row, the first and last line any depth in range can show it, or None.
 
-        The first line ``[min_depth_m, max_depth_m]`` can show the row and its pass (no
-        latency: a lower bound); ``inf`` when unknown.
+        ``(first, last)`` (H,) float64 over ``[min_depth_m, max_depth_m]`` (a row's last
+        line is ``inf`` when any pixel's is unknown; its first ignores those); None when
+        the line is not monotone in depth, where the range's ends bound nothing.
         """
+        if self._monotone == 0:
+            return None
         g = self.geometry
         c = self.config
         with np.errstate(invalid='ignore', divide='ignore'):
-            ends = [se.line_at_depth(g, np.full(g.shape, z)) for z in
-                    (c.min_depth_m, c.max_depth_m)]
-            first = np.min(np.stack(ends), axis=0)
+            ends = np.stack([se.line_at_depth(g, np.full(g.shape, z)) for z in
+                             (c.min_depth_m, c.max_depth_m)])
+            first, last = np.min(ends, axis=0), np.max(ends, axis=0)
             row_first = np.min(np.where(np.isfinite(first), first, np.inf), axis=1)
+            row_last = np.max(np.where(np.isfinite(last), last, np.inf), axis=1)
+        return row_first, row_last
+
+    def _row_open_us(self, lines_of_rows):
+        """Per row, the earliest time any depth in range can light it [µs] (H,) float32.
+
+        The first line of :meth:`_row_line_range` and its pass (no latency: a lower
+        bound); ``inf`` when unknown (the quiet rule then never takes the row).
+        """
+        g = self.geometry
         out = np.full(g.height, np.inf, np.float32)
+        if lines_of_rows is None:
+            return out
+        row_first = lines_of_rows[0]
         ok = np.isfinite(row_first)
         k = np.clip(np.floor(row_first[ok]), 0, g.lines - 1).astype(np.int64)
         phase = np.minimum(g.phase_even_us.min(axis=1), g.phase_odd_us.min(axis=1))[ok]
         out[ok] = g.line_start_us[k] + phase
         return out
 
-    def _row_completion_us(self):
+    def _row_completion_us(self, lines_of_rows):
         """Per row, when its events are in [µs after the origin] (H,), non-decreasing.
 
-        The last line any depth in ``[min_depth_m, max_depth_m]`` can show the row, its pass
-        and the latency margin; ``inf`` (voted at the close) for rows whose last line is
-        past the scan or unknown, and for every row when the line is not monotone in depth.
+        The last line of :meth:`_row_line_range`, its pass and the latency margin;
+        ``inf`` (voted at the close) for rows whose last line is past the scan or unknown,
+        and for every row when the line is not monotone in depth.
         """
         g = self.geometry
-        c = self.config
         out = np.full(g.height, np.inf)
-        if self._monotone == 0:
+        if lines_of_rows is None:
             return out
-        with np.errstate(invalid='ignore', divide='ignore'):
-            ends = [se.line_at_depth(g, np.full(g.shape, z)) for z in
-                    (c.min_depth_m, c.max_depth_m)]
-            last = np.max(np.stack(ends), axis=0)
-            row_last = np.max(np.where(np.isfinite(last), last, np.inf), axis=1)
-        nxt = np.ceil(row_last) + 1.0
+        nxt = np.ceil(lines_of_rows[1]) + 1.0
         ok = np.isfinite(nxt) & (nxt <= g.lines - 1)
         k = np.maximum(nxt[ok], 0).astype(np.int64)
         phase = np.maximum(g.phase_even_us.max(axis=1), g.phase_odd_us.max(axis=1))[ok]
@@ -775,40 +787,27 @@ class DepthEstimator:
             line, depth, rejected = self.finalize(line_int, fit, support)
             valid = int(np.count_nonzero(np.isfinite(depth)))
             decoded = int(np.count_nonzero(line_int >= 0))
+        ms['finalize'] = 1e3 * (time.perf_counter() - t)
+        t = time.perf_counter()
         off_surface = lateral_dropped = filtered_early = 0
         surface_support = self._surface_support(support)
-        if fast:
-            ms['finalize'] = 1e3 * (time.perf_counter() - t)
-            t = time.perf_counter()
-            # the surface filter and the row mean in one row loop; when the finish resumed
-            # after the early rows, after the rows of them filtered while the scan arrived
-            # (their lines are the close's, and the rows filtered were final)
-            if surface_support or self._lateral_px:
-                if refined_early and early.filtered_rows > 0:
-                    filtered_early = early.filtered_rows
-                    off_surface, lateral_dropped = self._surface_lateral(
-                        line, depth, surface_support,
-                        out=(early.filtered_line, early.filtered_depth),
-                        rows=(filtered_early, line.shape[0]))
-                    off_surface += early.filtered_counts[0]
-                    lateral_dropped += early.filtered_counts[1]
-                    line, depth = early.filtered_line, early.filtered_depth
-                else:
-                    off_surface, lateral_dropped = self._surface_lateral(
-                        line, depth, surface_support)
-        else:
-            if surface_support:
-                off_surface = ln.surface_support_filter(line, depth, self._row_slope,
-                                                        c.surface_support_lines,
-                                                        surface_support, self.backend)
-            ms['finalize'] = 1e3 * (time.perf_counter() - t)
-            t = time.perf_counter()
-            if self._lateral_px:
-                lateral_dropped = ln.lateral_refine(line, depth, g, c.refine_lateral_px,
-                                                    c.refine_lateral_lines, c.min_depth_m,
-                                                    c.max_depth_m, self.backend)
+        if surface_support or self._lateral_px:
+            if refined_early and early.filtered_rows > 0:
+                # the finish resumed after the early rows: their lines are the close's,
+                # so the rows of them filtered while the scan arrived are final
+                filtered_early = early.filtered_rows
+                off_surface, lateral_dropped = self._surface_lateral(
+                    line, depth, surface_support,
+                    out=(early.filtered_line, early.filtered_depth),
+                    rows=(filtered_early, line.shape[0]))
+                off_surface += early.filtered_counts[0]
+                lateral_dropped += early.filtered_counts[1]
+                line, depth = early.filtered_line, early.filtered_depth
+            else:
+                off_surface, lateral_dropped = self._surface_lateral(line, depth,
+                                                                     surface_support)
         valid -= off_surface + lateral_dropped
-        ms['lateral'] = 1e3 * (time.perf_counter() - t)
+        ms['lateral'] = 1e3 * (time.perf_counter() - t)   # the surface filter + the row mean
         ms['depth'] = sum(ms.values())
         if early is not None:
             ms['decode_early'] = early.ms
@@ -1198,12 +1197,12 @@ class DepthEstimator:
         return int(c.refine_lateral_px) if c.refine and c.refine_lateral_px > 0 else 0
 
     def _surface_lateral(self, line, depth, surface_support, out=None, rows=None):
-        """:func:`.lines.surface_lateral_rows` with this estimator's settings (numba)."""
+        """:func:`.lines.surface_lateral_rows` with this estimator's settings."""
         c = self.config
         return ln.surface_lateral_rows(
             line, depth, self.geometry, self._row_slope, c.surface_support_lines,
             surface_support, self._lateral_px, c.refine_lateral_lines, c.min_depth_m,
-            c.max_depth_m, out=out, rows=rows)
+            c.max_depth_m, out=out, rows=rows, backend=self.backend)
 
     def _filter_early(self, early):
         """Filter and average the early rows the finish will not change again.
