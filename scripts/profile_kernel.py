@@ -2,7 +2,7 @@
 """Profile one numba kernel of the depth pipeline with ``perf``, down to its hot loops.
 
     python scripts/profile_kernel.py --kernel refine_finish_rows [--scene branch
-        --distance-m 1.0] [--seconds 8] [--top 12] [--annotate 2]
+        --distance-m 1.0] [--call 0] [--seconds 8] [--top 12] [--annotate 2]
 
 Why a script: numba's machine code lives in anonymous JIT memory, so ``perf report`` shows
 bare addresses ("[JIT] tid …") and llvmlite's build has no perf JIT listener. Here the
@@ -46,6 +46,9 @@ def build_parser():
     parser.add_argument('--distance-m', type=float, default=0.6)
     parser.add_argument('--ambient', choices=('low', 'bright'), default='low')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--call', type=int, default=0,
+                        help="which of the kernel's calls in the scan to profile (0 = the "
+                             'first; the envelope: 1 = its second pass)')
     parser.add_argument('--seconds', type=float, default=8.0,
                         help='time the child spends calling the kernel')
     parser.add_argument('--top', type=int, default=12, help='hot blocks listed')
@@ -72,7 +75,7 @@ def perf_problem():
 
 
 def capture_arguments(args):
-    """Run one rig scan through the pipeline and return the kernel's first call's args."""
+    """Run one rig scan through the pipeline and return the args of the kernel's call ``--call``."""
     import numpy as np
     from evspec_depth.core.backend import numba_kernels
     from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
@@ -94,7 +97,7 @@ def capture_arguments(args):
     captured = []
 
     def spy(*call_args):
-        if not captured:
+        if len(captured) <= args.call:
             captured.append(tuple(a.copy() if isinstance(a, np.ndarray) else a
                                   for a in call_args))
         return original(*call_args)
@@ -104,9 +107,10 @@ def capture_arguments(args):
         estimator.depth_from_events(frame.events, int(frame.triggers['t'][0]))
     finally:
         setattr(kernels, args.kernel, original)
-    if not captured:
-        raise SystemExit(f'{args.kernel} was not called on this scan (try another scene)')
-    return captured[0]
+    if len(captured) <= args.call:
+        raise SystemExit(f'{args.kernel} was called {len(captured)} times on this scan, not '
+                         f'{args.call + 1} (try another scene)')
+    return captured[args.call]
 
 
 def child(args, out):

@@ -103,10 +103,13 @@ def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
     _assert_same(result, reference)
     assert 0 < result.early_rows <= early.rows - 2
     # the finish had read the changed rows: it runs whole at the close; the envelope's
-    # first pass goes on from the rows above the first changed row's neighbourhood (the
-    # late votes changed the field around v0 too: its rows there are decoded again)
+    # first pass keeps its early rows but answers again the pixels within its radius of
+    # the rows decoded again (the late votes changed the field around v0 too: its rows
+    # there are decoded again)
     assert early.finish_rows > min(v0, v1) and result.early_refined_rows == 0
-    assert 0 < result.early_envelope_rows <= min(v0, v1) - est.config.envelope_radius_px
+    assert result.early_envelope_rows == early.envelope_rows
+    width = est.geometry.width
+    assert width <= result.early_envelope_stale < 0.5 * early.envelope_rows * width
 
 
 def test_a_band_decoded_with_a_field_the_close_does_not_find_is_decoded_again(
@@ -186,9 +189,14 @@ def test_a_layered_scene_decodes_early_as_it_would_at_the_close(calib):
     result = est.depth_from_partial(_partial(est, events, origin))
     _assert_same(result, reference)
     assert result.early_rows > 0
-    # the layer split re-decoded pixels: the envelope and the finish run whole
+    # the layer split re-decoded pixels: the finish runs whole; the envelope's first pass
+    # answers again only the pixels the layer changed and those around them (and the
+    # near-rule pixels), keeping the early answers of the others
     assert reference.stats['layer_relabelled'] > 0
-    assert result.early_envelope_rows == 0 and result.early_refined_rows == 0
+    assert result.early_refined_rows == 0
+    assert result.early_envelope_rows > 0.9 * est.geometry.height
+    assert 0 < result.early_envelope_stale < 0.2 * result.early_envelope_rows * \
+        est.geometry.width
 
 
 def test_the_band_policy_leaves_rows_without_settled_taps_to_the_close(plane_scan):
@@ -344,3 +352,61 @@ def test_rows_quiet_after_their_surface_swept_past_are_decoded_before_the_depth_
     assert partial._quiet_rows(late) == 3
     monkeypatch.setattr(DepthEstimator, 'ROW_QUIET_US', 0.0)
     assert partial._quiet_rows(late) == 0
+
+
+def test_the_stale_early_envelope_pixels_are_those_whose_inputs_changed():
+    """``envelope_stale`` against its definition, on random maps (numba kernel alone)."""
+    from evspec_depth.core.backend import numba_kernels
+    kernels = numba_kernels()
+    if kernels is None:
+        pytest.skip('numba not importable')
+    rng = np.random.default_rng(4)
+    height, width, radius, read, rows = 40, 50, 3, 36, 33
+    lines_read = rng.integers(-1, 700, (height, width)).astype(np.int32)
+    depths_read = rng.uniform(0.3, 2.0, (height, width)).astype(np.float32)
+    line, depth = lines_read.copy(), depths_read.copy()
+    line[5, 7] += 1                 # another line
+    depth[20, 0] = np.nextafter(depth[20, 0], np.float32(3))   # one ulp: another depth
+    line[35, 49] -= 1               # read by rows 32..38: rows < 33 only count
+    line[38, 10] += 1               # beyond the rows read: not a change of the pass's
+    gates_read = rng.integers(0, 2, (height, width)).astype(np.uint8)
+    gate = gates_read.copy()
+    gate[12, 30] ^= 1
+    near = np.zeros((height, width), np.uint8)
+    near[25, 25] = 1
+    redo = np.zeros(height, np.uint8)
+    redo[15] = 1
+
+    changed = np.zeros((height, width), bool)
+    changed[:read] = (line[:read] != lines_read[:read]) | (
+        depth[:read].view(np.uint32) != depths_read[:read].view(np.uint32))
+    changed[:read][redo[:read] != 0] = True
+    pad = np.pad(changed, radius)
+    spread = np.zeros((height, width), bool)
+    for dv in range(-radius, radius + 1):
+        for du in range(-radius, radius + 1):
+            spread |= pad[radius + dv:radius + dv + height, radius + du:radius + du + width]
+    stale = (spread | (gate != gates_read) | (near != 0))[:rows]
+
+    moves = np.array([[v, u, 1] for v in range(0, rows, 2) for u in range(0, width, 3)],
+                     np.int32)
+    count = len(moves)
+    moves = np.concatenate([moves, np.full((5, 3), -7, np.int32)])
+    expected_moves = moves[:count][~stale[moves[:count, 0], moves[:count, 1]]]
+    suspects = rng.integers(0, 2, (height, width)).astype(np.uint8)
+    before = suspects.copy()
+    out = np.full((height, width), 9, np.uint8)
+    kept, flagged = kernels.envelope_stale(
+        line, lines_read, depth.view(np.uint32), depths_read.view(np.uint32), gate,
+        gates_read, near, redo, read, rows, radius, moves, count, suspects,
+        np.empty((height, width), np.uint8), np.empty(width, np.uint8),
+        np.empty(height, np.uint8), np.empty(width + 1, np.int32), out)
+    assert flagged == np.count_nonzero(stale)
+    np.testing.assert_array_equal(out[:rows], (stale & (gate[:rows] != 0)).astype(np.uint8))
+    np.testing.assert_array_equal(out[rows:], 9)        # rows after are not touched
+    assert kept == len(expected_moves) and 0 < kept < count    # in order, compacted
+    np.testing.assert_array_equal(moves[:kept], expected_moves)
+    np.testing.assert_array_equal(suspects[:rows], np.where(stale, 0, before[:rows]))
+    np.testing.assert_array_equal(suspects[rows:], before[rows:])
+    assert stale[2, 4] and stale[8, 10] and not stale[9, 11]    # the line at (5, 7), ± 3
+    assert stale[17, 0] and stale[32, 46] and not stale[1, 49]

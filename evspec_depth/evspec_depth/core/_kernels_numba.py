@@ -2598,6 +2598,98 @@ def envelope_region(moves, count, radius, gate, suspects, out):
                     out[y, x] = gate[y, x] != 0 if gated else 1
 
 
+@_jit
+def envelope_stale(line, lines_read, depth_bits, depths_read_bits, gate, gates_read,
+                   near_mask, redo, read, rows, radius, moves, count, suspects, spread,
+                   row_scratch, row_changed, prefix, out):
+    """Mark the pixels whose early first envelope pass no longer holds; drop their moves.
+
+    The early pass (:func:`envelope_lines_rows` over rows ``< rows``, while the scan
+    arrived) answered each pixel from its own gate and near flag and the lines, depths and
+    times within ``radius`` (a square) of it, as they were then: ``lines_read`` /
+    ``depths_read_bits`` (the rows ``< read`` it read; depths as their float32 bits) and
+    ``gates_read``. A pixel's answer is stale when its gate differs from the one the pass
+    saw, when it is a near-rule pixel (``near_mask`` (H, W) uint8, size 0: none; the early
+    pass ran without the rule), or when a pixel within ``radius`` has another line or depth
+    now or lies on a row decoded again (``redo`` (H,) uint8: its times may have changed).
+
+    ``out`` (H, W) uint8, rows ``< rows``: 1 where the pixel is stale and its gate open
+    now — the gate of the pass that answers them again (every other pixel of those rows
+    0). The early moves of stale pixels are dropped from ``moves[:count]`` (compacted in
+    place, in order) and their suspect flags cleared (``suspects`` size 0: none kept).
+    ``spread`` (H, W), ``row_scratch`` (W,), ``row_changed`` (H,) uint8 and ``prefix``
+    (W + 1,) int32 scratch. Returns ``(moves kept, stale pixels)``.
+    """
+    height, width = line.shape
+    one = np.uint8(1)
+    for v in range(read):
+        changed = 0
+        if redo[v]:
+            for u in range(width):
+                row_scratch[u] = one
+            changed = width
+        else:
+            line_row, read_row = line[v], lines_read[v]
+            bits_row, bits_read = depth_bits[v], depths_read_bits[v]
+            for u in range(width):
+                d = np.uint8((line_row[u] != read_row[u]) | (bits_row[u] != bits_read[u]))
+                row_scratch[u] = d
+                changed |= d
+        row_changed[v] = one if changed else np.uint8(0)
+        if changed:
+            # spread along the row: any change within radius, from the row's running
+            # count of changes (prefix (W + 1,) int32; straight loops past the ends)
+            out_row = spread[v]
+            run = np.int32(0)
+            prefix[0] = 0
+            for u in range(width):
+                run += np.int32(row_scratch[u])
+                prefix[u + 1] = run
+            inner = min(radius, width)
+            for u in range(inner):
+                out_row[u] = np.uint8(prefix[min(u + radius + 1, width)] > 0)
+            for u in range(inner, width - radius - 1):
+                out_row[u] = np.uint8(prefix[u + radius + 1] > prefix[u - radius])
+            for u in range(max(width - radius - 1, inner), width):
+                out_row[u] = np.uint8(prefix[width] > prefix[u - radius])
+    near = near_mask.size > 0
+    stale = 0
+    for v in range(min(rows, height)):
+        out_row, gate_row, gate_read = out[v], gate[v], gates_read[v]
+        for u in range(width):
+            out_row[u] = np.uint8(gate_row[u] != gate_read[u])
+        if near:
+            near_row = near_mask[v]
+            for u in range(width):
+                out_row[u] |= np.uint8(near_row[u] != 0)
+        for j in range(max(v - radius, 0), min(v + radius + 1, read)):
+            if row_changed[j]:
+                spread_row = spread[j]
+                for u in range(width):
+                    out_row[u] |= spread_row[u]
+        for u in range(width):
+            stale += np.int32(out_row[u])
+    kept = 0
+    for i in range(count):
+        v = moves[i, 0]
+        u = moves[i, 1]
+        if out[v, u] == 0:
+            moves[kept, 0] = v
+            moves[kept, 1] = u
+            moves[kept, 2] = moves[i, 2]
+            kept += 1
+    track = suspects.size > 0
+    for v in range(min(rows, height)):
+        out_row, gate_row = out[v], gate[v]
+        if track:
+            suspect_row = suspects[v]
+            for u in range(width):
+                suspect_row[u] &= one - out_row[u]
+        for u in range(width):
+            out_row[u] &= np.uint8(gate_row[u] != 0)
+    return kept, stale
+
+
 @numba.njit(cache=True, nogil=True, error_model='numpy')
 def _second_layer_bin(h, min_votes, nearer, smooth):
     """Return the second-layer bin of one block's inverse-depth histogram ``h`` (-1 = none)."""

@@ -168,8 +168,9 @@ class DepthResult:
     many of those rows the close kept; ``early_refined_rows``: how many rows the sub-line
     fit, support filter and triangulation had finished while the scan arrived, which the
     close kept (its loop resumed after them); ``early_envelope_rows``: the same for the
-    envelope's first pass; ``early_filtered_rows``: for the surface-support filter and
-    the row mean.
+    envelope's first pass, of whose pixels the close answered ``early_envelope_stale``
+    again (their inputs had changed since); ``early_filtered_rows``: for the
+    surface-support filter and the row mean.
     """
 
     depth: np.ndarray
@@ -182,6 +183,7 @@ class DepthResult:
     early_rows: int = 0
     early_refined_rows: int = 0
     early_envelope_rows: int = 0
+    early_envelope_stale: int = 0
     early_filtered_rows: int = 0
 
     @property
@@ -371,6 +373,8 @@ class EarlyDecode:
         self.rows_read = 0
         self.finish_rows = 0
         self.lines_read = None
+        self.depths_read = None
+        self.gates_read = None
         self.out_line = None
         self.out_depth = None
         self.filtered_rows = 0
@@ -750,17 +754,19 @@ class DepthEstimator:
                     self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        moved = envelope_early = 0
+        moved = envelope_early = envelope_stale = 0
         # the rows the early envelope pass and finish read: unchanged so far? (compared
         # once; unless the envelope moves pixels, the finish needs no second look)
         read_same = fast and early is not None and early.rows_read > 0 and np.array_equal(
             line_int[:early.rows_read], early.lines_read[:early.rows_read])
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
-            # (the early pass ran without the near rule: of no use where a layer is)
-            first = self._early_envelope(early, line_int, redo, relabelled, read_same) \
-                if fast and early is not None and layer_pixels is None else None
-            envelope_early = 0 if first is None else first[0]
+            first = self._early_envelope(early, line_int, depth0, tmap, redo, layer_pixels,
+                                         relabelled, read_same) \
+                if fast and early is not None else None
+            if first is not None:
+                envelope_early, envelope_stale = first[0], first[4]
+                first = first[:4]
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
                                          monotone=self._monotone, gate=gate,
@@ -828,6 +834,7 @@ class DepthEstimator:
                            int(np.count_nonzero(redo == 0)),
                            early_refined_rows=refined_early,
                            early_envelope_rows=envelope_early,
+                           early_envelope_stale=envelope_stale,
                            early_filtered_rows=filtered_early)
 
     def _layer(self, tmap, depth0, prior):
@@ -1238,21 +1245,27 @@ class DepthEstimator:
         row further); the rows read are copied for the close's check.
         """
         c = self.config
+        b = self._buffers()
         if early.lines_read is None:
             shape = early.line_int.shape
             early.lines_read = np.empty(shape, np.int32)
+            early.depths_read = np.empty(shape, np.float32)
             early.out_line = np.empty(shape, np.float32)
             early.out_depth = np.empty(shape, np.float32)
         early.lines_read[early.rows_read:rows] = early.line_int[early.rows_read:rows]
+        early.depths_read[early.rows_read:rows] = b['depth0'][early.rows_read:rows]
         early.rows_read = max(early.rows_read, rows)
         envelope_to = rows - c.envelope_radius_px
         if c.envelope and self._gate_valid and envelope_to > early.envelope_rows:
             if early.envelope_moves is None:
                 early.envelope_moves = np.empty((early.line_int.size, 3), np.int32)
                 early.envelope_suspects = np.zeros(early.line_int.shape, np.uint8)
+                early.gates_read = np.empty(early.line_int.shape, np.uint8)
+            early.gates_read[early.envelope_rows:envelope_to] = \
+                b['gate'][early.envelope_rows:envelope_to]
             early.envelope_count = se.envelope_pass_rows(
-                early.line_int, self._buffers()['depth0'], tmap, self.geometry,
-                early.prior.offset_us, self._monotone, self._buffers()['gate'],
+                early.line_int, b['depth0'], tmap, self.geometry,
+                early.prior.offset_us, self._monotone, b['gate'],
                 early.envelope_moves,
                 early.envelope_suspects if c.envelope_passes > 1 else se._NO_GATE,
                 row_from=early.envelope_rows, row_to=envelope_to,
@@ -1292,34 +1305,52 @@ class DepthEstimator:
         return max(min(rows, moved_from - (c.envelope_passes - 1) * c.envelope_radius_px),
                    0)
 
-    def _early_envelope(self, early, line_int, redo, relabelled, read_same):
-        """Return the early envelope pass (``first_pass``) as far as the close can go on.
+    def _early_envelope(self, early, line_int, depth0, tmap, redo, layer_pixels, relabelled,
+                        read_same):
+        """Return the envelope's first pass over the early rows for the close, or None.
 
-        None when the layer split re-decoded pixels (the early pass ran without the near
-        rule) or no early pass ran. Else its rows above the first row it read that
-        changed — decoded again (``redo``: a late event or another field) or with other
-        lines (``read_same`` False: compared row by row) — less ``envelope_radius_px``:
-        their moves (in row order) and suspect flags are kept, the flags of the rows
-        after them cleared.
+        ``(rows, moves, count, suspects)`` (``first_pass`` of
+        :func:`.surface_envelope.envelope_redecode`) and the pixels answered again; None
+        when no early pass ran. When nothing it read changed — no row decoded again
+        (``redo``), no pixel re-decoded by the layer split (``relabelled``), its lines as
+        read (``read_same``) — its moves and suspect flags as they are. Else the pixels
+        whose answer may have changed (:func:`envelope_stale`: another gate, a near-rule
+        pixel — the early pass ran without the rule — or another line, depth or row of
+        times within ``envelope_radius_px``) are answered again, with the close's inputs,
+        and their early moves and flags replaced: the same pass over those rows as the
+        close's own, bit for bit, for the work of the pixels that changed.
         """
-        if early.envelope_rows <= 0 or relabelled or not self._gate_valid:
+        if early.envelope_rows <= 0 or not self._gate_valid:
             return None
         rows = early.envelope_rows
         read = early.rows_read
-        changed = np.flatnonzero(redo[:read])
-        if not read_same:
-            differ = np.flatnonzero((line_int[:read] != early.lines_read[:read]).any(axis=1))
-            changed = np.concatenate((changed[:1], differ[:1]))
-        if changed.size:
-            rows = min(rows, int(changed.min()) - self.config.envelope_radius_px)
-        if rows <= 0:
-            return None
-        count = early.envelope_count
-        if rows < early.envelope_rows:
-            count = int(np.searchsorted(early.envelope_moves[:count, 0], rows))
-            if early.envelope_suspects.size:
-                early.envelope_suspects[rows:] = 0
-        return (rows, early.envelope_moves, count, early.envelope_suspects)
+        if read_same and not relabelled and not redo[:read].any():
+            return (rows, early.envelope_moves, early.envelope_count,
+                    early.envelope_suspects, 0)
+        c = self.config
+        b = self._buffers()
+        if 'stale' not in b:
+            height, width = line_int.shape
+            b['stale'] = np.empty((height, width), np.uint8)
+            b['stale_spread'] = np.empty((height, width), np.uint8)
+            b['stale_row'] = np.empty(width, np.uint8)
+            b['stale_rows'] = np.empty(height, np.uint8)
+            b['stale_prefix'] = np.empty(width + 1, np.int32)
+        gate = b['gate']
+        moves = early.envelope_moves
+        suspects = early.envelope_suspects if c.envelope_passes > 1 else se._NO_GATE
+        kept, stale = numba_kernels().envelope_stale(
+            line_int, early.lines_read, depth0.view(np.uint32),
+            early.depths_read.view(np.uint32), gate, early.gates_read,
+            layer_pixels if layer_pixels is not None else se._NO_GATE, redo, read, rows,
+            c.envelope_radius_px, moves, early.envelope_count, suspects,
+            b['stale_spread'], b['stale_row'], b['stale_rows'], b['stale_prefix'], b['stale'])
+        count = se.envelope_pass_rows(
+            line_int, depth0, tmap, self.geometry, early.prior.offset_us, self._monotone,
+            b['stale'], moves, suspects, row_from=0, row_to=rows, first_move=kept,
+            radius=c.envelope_radius_px, near_mask=layer_pixels,
+            surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())
+        return (rows, moves, count, early.envelope_suspects, int(stale))
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.
