@@ -75,7 +75,7 @@ def perf_problem():
 
 
 def capture_arguments(args):
-    """Run one rig scan through the pipeline and return the args of the kernel's call ``--call``."""
+    """Run one rig scan through the pipeline; return the args of the kernel's call ``--call``."""
     import numpy as np
     from evspec_depth.core.backend import numba_kernels
     from evspec_depth.core.pipeline import DepthConfig, DepthEstimator
