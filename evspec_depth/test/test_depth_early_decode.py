@@ -410,3 +410,51 @@ def test_the_stale_early_envelope_pixels_are_those_whose_inputs_changed():
     np.testing.assert_array_equal(suspects[rows:], before[rows:])
     assert stale[2, 4] and stale[8, 10] and not stale[9, 11]    # the line at (5, 7), ± 3
     assert stale[17, 0] and stale[32, 46] and not stale[1, 49]
+
+
+def test_the_close_computed_early_is_taken_only_while_the_time_map_is_the_same(
+        calib, monkeypatch):
+    """Every row early with the whole field: the close is computed then, on copies."""
+    from evspec_depth.core.backend import numba_kernels
+    if numba_kernels() is None:
+        pytest.skip('numba not importable: only the numba path decodes early')
+    from evspec_depth.tools.depth_bench import simulate
+    _, events, origin, _ = simulate(calib, 'statue', 0.5, 2, 0)[1]    # layers, moves
+    est = DepthEstimator(calib)
+    reference = est.depth_from_events(events, origin)
+    assert reference.stats['envelope_moved'] > 0
+    partial = _partial(est, events, origin)
+    assert partial.early.speculative is not None
+    kernels_called = []
+    for name in ('envelope_lines_rows', 'refine_finish_rows', 'decode_lines_split'):
+        kernel = getattr(numba_kernels(), name)
+        monkeypatch.setattr(numba_kernels(), name, lambda *a, _k=kernel, _n=name:
+                            kernels_called.append(_n) or _k(*a))
+    taken = est.depth_from_partial(partial)
+    _assert_same(taken, reference)
+    assert 'speculated' in taken.ms and kernels_called == []     # only the check is left
+    monkeypatch.undo()
+    # the scratch is free again and the next scan is its own: the same as the whole scan
+    _, events2, origin2, _ = simulate(calib, 'statue', 0.5, 2, 1)[1]
+    _assert_same(est.depth_from_partial(_partial(est, events2, origin2)),
+                 est.depth_from_events(events2, origin2))
+    # a late event in a pixel without a time (noise): the close does it all itself, from
+    # the early rows the speculation left as they were
+    late_partial = _partial(est, events, origin)
+    first = late_partial.time_us
+    v, u = np.argwhere(~np.isfinite(first))[0]
+    late = events[:1].copy()
+    late['x'], late['y'], late['p'], late['t'] = u, v, 1, events['t'][-1]
+    late_partial.add(late)
+    with_late = est.depth_from_partial(late_partial)
+    assert 'speculated' not in with_late.ms and with_late.early_rows > 0
+    _assert_same(with_late, est.depth_from_events(np.concatenate([events, late]), origin))
+    # another projector power at the close: another prior, computed at the close
+    dimmed = est.depth_from_partial(_partial(est, events, origin), power=0.5)
+    assert 'speculated' not in dimmed.ms
+    _assert_same(dimmed, est.depth_from_events(events, origin, power=0.5))
+    # off: no close computed early, the same result
+    monkeypatch.setattr(DepthEstimator, 'speculate_while_arriving', False)
+    plain = _partial(est, events, origin)
+    assert plain.early.speculative is None
+    _assert_same(est.depth_from_partial(plain), reference)
