@@ -15,7 +15,6 @@ Every stage has a numba kernel and a numpy path with the same algorithm
 with the depth image, the intermediate maps and per-stage timings.
 """
 
-import copy
 import time
 from dataclasses import dataclass, field, fields, replace
 
@@ -352,9 +351,7 @@ class EarlyDecode:
     the close (the whole field and the votes it was resolved from, copied), which the
     close takes when its votes are still the same bit for bit; ``whole_layer``: the layer
     split of every row's early depths then, which it takes when it decodes no row again
-    and the floor moves no pixel. ``speculative``: ``(result, time map bits, votes)`` of
-    the whole close computed then on copies (:meth:`DepthEstimator._speculate`), which
-    the close returns when the time map and the votes are still those bit for bit.
+    and the floor moves no pixel.
     """
 
     def __init__(self, shape, config, prior, changed_rows):
@@ -386,7 +383,6 @@ class EarlyDecode:
         self.filtered_counts = (0, 0)
         self.whole_field = None
         self.whole_layer = None
-        self.speculative = None
 
     @property
     def rows(self):
@@ -419,7 +415,6 @@ class DepthEstimator:
                                          c.latency_block_px)
         self.scan_window_us = float(c.scan_window_us or self.geometry.frame_period_us)
         self._scratch = None
-        self._speculation_scratch = None    # the scratch of a close computed early
         self._monotone = se.line_depth_monotonicity(self.geometry)
         self._row_slope = ln.line_row_slope(self.geometry)
         lines_of_rows = self._row_line_range()
@@ -661,19 +656,9 @@ class DepthEstimator:
         votes = partial.votes if (partial.block, partial.row_step) == \
             (c.latency_block_px, c.latency_step) else None
         early = partial.early if votes is not None and time_offset_us == 0.0 else None
-        t = time.perf_counter()
-        result = self._speculated(partial, early, power, time_offset_us)
-        if result is not None:
-            # computed while the last packets arrived; what is left is the check
-            spent = result.ms
-            result.ms = {'speculated': spent['depth'],
-                         'depth': 1e3 * (time.perf_counter() - t)}
-        else:
-            result = self.depth_from_time_map(partial.time_us, time_offset_us, power,
-                                              pixels_with_events=partial.pixels,
-                                              votes=votes, early=early)
-        if early is not None:
-            result.ms['decode_early'] = early.ms
+        result = self.depth_from_time_map(partial.time_us, time_offset_us, power,
+                                          pixels_with_events=partial.pixels, votes=votes,
+                                          early=early)
         result.ms['time_map'] = 0.0
         result.ms['time_map_incremental'] = partial.ms
         result.ms['total'] = result.ms['depth']
@@ -1036,80 +1021,7 @@ class DepthEstimator:
         self._scratch_owner = early
         if self.refine_while_arriving and not early.finish_blocked:
             self._finish_early(partial.time_us, early, limit)
-        if complete and self.speculate_while_arriving:
-            self._speculate(partial, early)
         early.ms += 1e3 * (time.perf_counter() - t0)
-
-    speculate_while_arriving = True
-    """With :attr:`decode_while_arriving`: once every row is decoded early with the whole
-    field, compute the whole close then, on copies (:meth:`_speculate`); the close returns
-    it when no event changed the time map since (the same result, tests compare both)."""
-
-    SPECULATION_COPIED = ('resid', 'depth0', 'gate', 'floor_flags', 'floor_rows')
-    """The scratch arrays that hold an early decode's state for its close (copied into the
-    speculation's own scratch; the rest of it is the close's working space)."""
-
-    def _speculate(self, partial, early):
-        """Compute the close of ``partial`` now, while its last packets may still come.
-
-        Every row is decoded with the whole field: unless a later event changes the time
-        map, the close's inputs are all here. The close runs on copies — its own scratch
-        (:attr:`_speculation_scratch`, with the early decode's arrays copied in) and an
-        :class:`EarlyDecode` whose mutable parts are copies (the finish, filter and row
-        mean run whole there) — so that the real close can still do everything itself
-        from the early rows when an event came after all. The estimator's state is put
-        back as it was.
-        """
-        b = self._buffers()
-        saved = (self._scratch, self._scratch_owner, self._gate_valid, self._floor_screened,
-                 self._open_off_pixels, self._refine_early_skips)
-        if self._speculation_scratch is None:
-            self._scratch = None
-            self._speculation_scratch = self._buffers()
-            self._scratch = b
-        spec_b = self._speculation_scratch
-        for name in self.SPECULATION_COPIED:
-            np.copyto(spec_b[name], b[name])
-        spec = copy.copy(early)
-        spec.line_int = early.line_int.copy()
-        spec.finish_rows = spec.refine_step = spec.filtered_rows = 0
-        spec.filtered_counts = (0, 0)
-        if early.envelope_moves is not None:
-            if 'speculation_moves' not in spec_b:
-                spec_b['speculation_moves'] = np.empty_like(early.envelope_moves)
-            spec.envelope_moves = spec_b['speculation_moves']
-            spec.envelope_moves[:early.envelope_count] = \
-                early.envelope_moves[:early.envelope_count]
-            spec.envelope_suspects = early.envelope_suspects.copy()
-        tmap = partial.time_us
-        seen = (tmap.view(np.uint32).copy(), tuple(np.copy(v) for v in partial.votes))
-        self._scratch, self._scratch_owner = spec_b, spec
-        self._open_off_pixels = 0       # its finish runs whole: it leaves no flag set
-        try:
-            result = self.depth_from_time_map(tmap, pixels_with_events=partial.pixels,
-                                              votes=partial.votes, early=spec)
-        finally:
-            (self._scratch, self._scratch_owner, self._gate_valid, self._floor_screened,
-             self._open_off_pixels, self._refine_early_skips) = saved
-        early.speculative = (result, seen[0], seen[1])
-
-    def _speculated(self, partial, early, power, time_offset_us):
-        """Return the close :meth:`_speculate` computed, if it is this close's (or None).
-
-        It is when the close has the early decode's prior (power) and time offset and the
-        scan's time map and votes are still those it was computed from, bit for bit.
-        """
-        if early is None or early.speculative is None or time_offset_us != 0.0 \
-                or early.config is not self.config or early.prior != self.prior_for(power) \
-                or self._scratch_owner is not early:
-            return None
-        result, time_bits, votes = early.speculative
-        early.speculative = None
-        if not np.array_equal(partial.time_us.view(np.uint32), time_bits) or not all(
-                np.array_equal(a, b) for a, b in zip(partial.votes, votes)):
-            return None
-        self._scratch_owner = None      # the early rows are used: the scratch is free
-        return result
 
     def _floor_early(self, tmap, early, prior, start, stop):
         """Apply the latency floor to the early rows ``[start, stop)`` just decoded.
