@@ -12,7 +12,8 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   (``evspec_depth.conversions``);
 - ``at_close_median_ms`` / ``at_close_p95_ms``: what is left when a scan closes when the
   time map and the latency votes are built per 1 ms packet while it arrives (as
-  ``DepthStream`` / depth_node do) and the rows whose latency field is settled are
+  ``DepthStream`` / depth_node do: up to the time its ``ScanAssembler`` closes it,
+  ``close_after_us`` after the origin) and the rows whose latency field is settled are
   decoded in bands as they complete (``decode_while_arriving``; off with
   ``--no-decode-while-arriving``), the envelope's first pass and the sub-line fit,
   support filter and triangulation running over those rows too
@@ -128,7 +129,10 @@ def bench_scans(estimator, scans, warmup, repeats):
     from std_msgs.msg import Header
 
     from evspec_depth import conversions as conv
+    from evspec_depth.core.scans import ScanAssembler
     g = estimator.geometry
+    close_after_us = ScanAssembler(g.frame_period_us, g.active_scan_us,
+                                   g.scan_start_us).close_after_us
     header = Header(stamp=Time(sec=1, nanosec=0), frame_id='evspec_camera_optical_frame')
     depth_ms, full_ms, close_ms, packet_ms, stages = [], [], [], [], {}
     decode_ms, messages_ms = [], []
@@ -150,12 +154,14 @@ def bench_scans(estimator, scans, warmup, repeats):
             conv.pointcloud_msg(result.depth, g.ray_x, g.ray_y, header)
             t_messages = time.perf_counter()
             # the node's way: time map + latency votes per 1 ms packet while the scan
-            # arrives, the rest when it closes
+            # arrives, the rest when it closes — where the stream closes it: the events
+            # after origin + close_after_us belong to no scan (ScanAssembler)
             partial = estimator.open_time_map(origin)
             if partial is not None:
-                t_rel = events['t'] - events['t'][0]
+                arrived = events[:np.searchsorted(events['t'], origin + close_after_us)]
+                t_rel = arrived['t'] - arrived['t'][0]
                 cuts = np.searchsorted(t_rel, np.arange(1000, int(t_rel[-1]) + 1000, 1000))
-                for chunk in np.split(events, cuts):
+                for chunk in np.split(arrived, cuts):
                     partial.add(chunk)
                 t4 = time.perf_counter()
                 estimator.depth_from_partial(partial)
