@@ -109,7 +109,7 @@ def test_late_events_in_decoded_rows_are_decoded_again_at_the_close(plane_scan):
     assert early.finish_rows > min(v0, v1) and result.early_refined_rows == 0
     assert result.early_envelope_rows == early.envelope_rows
     width = est.geometry.width
-    assert width <= result.early_envelope_stale < 0.5 * early.envelope_rows * width
+    assert 0 < result.early_envelope_stale < 0.5 * early.envelope_rows * width
 
 
 def test_a_band_decoded_with_a_field_the_close_does_not_find_is_decoded_again(
@@ -374,13 +374,16 @@ def test_the_stale_early_envelope_pixels_are_those_whose_inputs_changed():
     gate[12, 30] ^= 1
     near = np.zeros((height, width), np.uint8)
     near[25, 25] = 1
-    redo = np.zeros(height, np.uint8)
-    redo[15] = 1
+    times_read = rng.uniform(0, 14000, (height, width)).astype(np.float32)
+    times_read[rng.random((height, width)) < 0.3] = np.nan
+    times = times_read.copy()
+    times[15, 44] = 100.0           # a late event, earlier than the pixel's first
+    times[30, 3] = np.nan if np.isfinite(times[30, 3]) else 50.0
 
     changed = np.zeros((height, width), bool)
     changed[:read] = (line[:read] != lines_read[:read]) | (
-        depth[:read].view(np.uint32) != depths_read[:read].view(np.uint32))
-    changed[:read][redo[:read] != 0] = True
+        depth[:read].view(np.uint32) != depths_read[:read].view(np.uint32)) | (
+        times[:read].view(np.uint32) != times_read[:read].view(np.uint32))
     pad = np.pad(changed, radius)
     spread = np.zeros((height, width), bool)
     for dv in range(-radius, radius + 1):
@@ -397,8 +400,9 @@ def test_the_stale_early_envelope_pixels_are_those_whose_inputs_changed():
     before = suspects.copy()
     out = np.full((height, width), 9, np.uint8)
     kept, flagged = kernels.envelope_stale(
-        line, lines_read, depth.view(np.uint32), depths_read.view(np.uint32), gate,
-        gates_read, near, redo, read, rows, radius, moves, count, suspects,
+        line, lines_read, depth.view(np.uint32), depths_read.view(np.uint32),
+        times.view(np.uint32), times_read.view(np.uint32), gate, gates_read, near, read, rows,
+        radius, moves, count, suspects,
         np.empty((height, width), np.uint8), np.empty(width, np.uint8),
         np.empty(height, np.uint8), np.empty(width + 1, np.int32), out)
     assert flagged == np.count_nonzero(stale)
@@ -410,3 +414,33 @@ def test_the_stale_early_envelope_pixels_are_those_whose_inputs_changed():
     np.testing.assert_array_equal(suspects[rows:], before[rows:])
     assert stale[2, 4] and stale[8, 10] and not stale[9, 11]    # the line at (5, 7), ± 3
     assert stale[17, 0] and stale[32, 46] and not stale[1, 49]
+    assert stale[12, 41] and stale[18, 47] and not stale[12, 40]     # the time at (15, 44)
+    assert stale[27, 0] and stale[32, 6]                              # the one at (30, 3)
+
+
+def test_scans_closed_where_the_stream_closes_them_give_the_whole_scans_depth(calib):
+    """The statue at 0.5 m, three scans cut at the assembler's close (layers, moves).
+
+    Rows still open at the close, rows decoded again, layer pixels the layer split left
+    on their line (near-rule pixels all the same): every scan as the whole scan's.
+    """
+    from evspec_depth.core.backend import numba_kernels
+    from evspec_depth.core.scans import ScanAssembler
+    from evspec_driver.core.virtual_rig import VirtualRig
+    if numba_kernels() is None:
+        pytest.skip('numba not importable: only the numba path decodes early')
+    est = DepthEstimator(calib)
+    g = est.geometry
+    close_after = ScanAssembler(g.frame_period_us, g.active_scan_us,
+                                g.scan_start_us).close_after_us
+    rig = VirtualRig('statue', calib, seed=0, scene_params={'distance_m': 0.5},
+                     encode=False)
+    stale = []
+    for frame in rig.frames(3):
+        origin = int(frame.triggers['t'][0])
+        events = frame.events[:np.searchsorted(frame.events['t'], origin + close_after)]
+        result = est.depth_from_partial(_partial(est, events, origin))
+        _assert_same(result, est.depth_from_events(events, origin))
+        assert 0 < result.early_rows < g.height
+        stale.append(result.early_envelope_stale)
+    assert max(stale) > 0

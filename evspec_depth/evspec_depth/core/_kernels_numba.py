@@ -2599,19 +2599,20 @@ def envelope_region(moves, count, radius, gate, suspects, out):
 
 
 @_jit
-def envelope_stale(line, lines_read, depth_bits, depths_read_bits, gate, gates_read,
-                   near_mask, redo, read, rows, radius, moves, count, suspects, spread,
-                   row_scratch, row_changed, prefix, out):
+def envelope_stale(line, lines_read, depth_bits, depths_read_bits, time_bits,
+                   times_read_bits, gate, gates_read, near_mask, read, rows, radius, moves,
+                   count, suspects, spread, row_scratch, row_changed, prefix, out):
     """Mark the pixels whose early first envelope pass no longer holds; drop their moves.
 
     The early pass (:func:`envelope_lines_rows` over rows ``< rows``, while the scan
     arrived) answered each pixel from its own gate and near flag and the lines, depths and
     times within ``radius`` (a square) of it, as they were then: ``lines_read`` /
-    ``depths_read_bits`` (the rows ``< read`` it read; depths as their float32 bits) and
-    ``gates_read``. A pixel's answer is stale when its gate differs from the one the pass
-    saw, when it is a near-rule pixel (``near_mask`` (H, W) uint8, size 0: none; the early
-    pass ran without the rule), or when a pixel within ``radius`` has another line or depth
-    now or lies on a row decoded again (``redo`` (H,) uint8: its times may have changed).
+    ``depths_read_bits`` / ``times_read_bits`` (the rows ``< read`` it read; depths and
+    times as their float32 bits) and ``gates_read``. A pixel's answer is stale when its
+    gate differs from the one the pass saw, when it is a near-rule pixel (``near_mask``
+    (H, W) uint8, size 0: none; the early pass ran without the rule), or when a pixel
+    within ``radius`` has another line, depth or time now (a late event, a row decoded
+    again with another field).
 
     ``out`` (H, W) uint8, rows ``< rows``: 1 where the pixel is stale and its gate open
     now — the gate of the pass that answers them again (every other pixel of those rows
@@ -2624,17 +2625,14 @@ def envelope_stale(line, lines_read, depth_bits, depths_read_bits, gate, gates_r
     one = np.uint8(1)
     for v in range(read):
         changed = 0
-        if redo[v]:
-            for u in range(width):
-                row_scratch[u] = one
-            changed = width
-        else:
-            line_row, read_row = line[v], lines_read[v]
-            bits_row, bits_read = depth_bits[v], depths_read_bits[v]
-            for u in range(width):
-                d = np.uint8((line_row[u] != read_row[u]) | (bits_row[u] != bits_read[u]))
-                row_scratch[u] = d
-                changed |= d
+        line_row, read_row = line[v], lines_read[v]
+        bits_row, bits_read = depth_bits[v], depths_read_bits[v]
+        time_row, time_read = time_bits[v], times_read_bits[v]
+        for u in range(width):
+            d = np.uint8((line_row[u] != read_row[u]) | (bits_row[u] != bits_read[u])
+                         | (time_row[u] != time_read[u]))
+            row_scratch[u] = d
+            changed |= d
         row_changed[v] = one if changed else np.uint8(0)
         if changed:
             # spread along the row: any change within radius, from the row's running

@@ -374,6 +374,7 @@ class EarlyDecode:
         self.finish_rows = 0
         self.lines_read = None
         self.depths_read = None
+        self.times_read = None
         self.gates_read = None
         self.out_line = None
         self.out_depth = None
@@ -762,7 +763,7 @@ class DepthEstimator:
         if c.envelope:
             gate = self._buffers()['gate'] if self._gate_valid else None
             first = self._early_envelope(early, line_int, depth0, tmap, redo, layer_pixels,
-                                         relabelled, read_same) \
+                                         read_same) \
                 if fast and early is not None else None
             if first is not None:
                 envelope_early, envelope_stale = first[0], first[4]
@@ -1250,10 +1251,12 @@ class DepthEstimator:
             shape = early.line_int.shape
             early.lines_read = np.empty(shape, np.int32)
             early.depths_read = np.empty(shape, np.float32)
+            early.times_read = np.empty(shape, np.float32)
             early.out_line = np.empty(shape, np.float32)
             early.out_depth = np.empty(shape, np.float32)
         early.lines_read[early.rows_read:rows] = early.line_int[early.rows_read:rows]
         early.depths_read[early.rows_read:rows] = b['depth0'][early.rows_read:rows]
+        early.times_read[early.rows_read:rows] = tmap[early.rows_read:rows]
         early.rows_read = max(early.rows_read, rows)
         envelope_to = rows - c.envelope_radius_px
         if c.envelope and self._gate_valid and envelope_to > early.envelope_rows:
@@ -1305,18 +1308,18 @@ class DepthEstimator:
         return max(min(rows, moved_from - (c.envelope_passes - 1) * c.envelope_radius_px),
                    0)
 
-    def _early_envelope(self, early, line_int, depth0, tmap, redo, layer_pixels, relabelled,
-                        read_same):
+    def _early_envelope(self, early, line_int, depth0, tmap, redo, layer_pixels, read_same):
         """Return the envelope's first pass over the early rows for the close, or None.
 
         ``(rows, moves, count, suspects)`` (``first_pass`` of
         :func:`.surface_envelope.envelope_redecode`) and the pixels answered again; None
         when no early pass ran. When nothing it read changed — no row decoded again
-        (``redo``), no pixel re-decoded by the layer split (``relabelled``), its lines as
-        read (``read_same``) — its moves and suspect flags as they are. Else the pixels
+        (``redo``), no layer split (``layer_pixels`` None: the pixels it decodes again
+        take the near rule, even those it leaves on their line), its lines as read
+        (``read_same``) — its moves and suspect flags as they are. Else the pixels
         whose answer may have changed (:func:`envelope_stale`: another gate, a near-rule
-        pixel — the early pass ran without the rule — or another line, depth or row of
-        times within ``envelope_radius_px``) are answered again, with the close's inputs,
+        pixel — the early pass ran without the rule — or another line, depth or time
+        within ``envelope_radius_px``) are answered again, with the close's inputs,
         and their early moves and flags replaced: the same pass over those rows as the
         close's own, bit for bit, for the work of the pixels that changed.
         """
@@ -1324,7 +1327,7 @@ class DepthEstimator:
             return None
         rows = early.envelope_rows
         read = early.rows_read
-        if read_same and not relabelled and not redo[:read].any():
+        if read_same and layer_pixels is None and not redo[:read].any():
             return (rows, early.envelope_moves, early.envelope_count,
                     early.envelope_suspects, 0)
         c = self.config
@@ -1341,8 +1344,9 @@ class DepthEstimator:
         suspects = early.envelope_suspects if c.envelope_passes > 1 else se._NO_GATE
         kept, stale = numba_kernels().envelope_stale(
             line_int, early.lines_read, depth0.view(np.uint32),
-            early.depths_read.view(np.uint32), gate, early.gates_read,
-            layer_pixels if layer_pixels is not None else se._NO_GATE, redo, read, rows,
+            early.depths_read.view(np.uint32), tmap.view(np.uint32),
+            early.times_read.view(np.uint32), gate, early.gates_read,
+            layer_pixels if layer_pixels is not None else se._NO_GATE, read, rows,
             c.envelope_radius_px, moves, early.envelope_count, suspects,
             b['stale_spread'], b['stale_row'], b['stale_rows'], b['stale_prefix'], b['stale'])
         count = se.envelope_pass_rows(
