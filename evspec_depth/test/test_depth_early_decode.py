@@ -197,6 +197,11 @@ def test_a_layered_scene_decodes_early_as_it_would_at_the_close(calib):
     assert result.early_envelope_rows > 0.9 * est.geometry.height
     assert 0 < result.early_envelope_stale < 0.2 * result.early_envelope_rows * \
         est.geometry.width
+    # its second pass too, over the rows whose first-pass moves were all found early
+    radius = est.config.envelope_radius_px
+    assert result.early_second_pass_rows == result.early_envelope_rows - radius
+    assert 0 < result.early_second_pass_stale < 0.2 * result.early_second_pass_rows * \
+        est.geometry.width
 
 
 def test_the_band_policy_leaves_rows_without_settled_taps_to_the_close(plane_scan):
@@ -444,3 +449,28 @@ def test_scans_closed_where_the_stream_closes_them_give_the_whole_scans_depth(ca
         assert 0 < result.early_rows < g.height
         stale.append(result.early_envelope_stale)
     assert max(stale) > 0
+
+
+def test_the_second_passs_region_by_rows_is_the_whole_regions():
+    """``envelope_region_rows`` over row ranges in turn equals ``envelope_region``."""
+    from evspec_depth.core.backend import numba_kernels
+    kernels = numba_kernels()
+    if kernels is None:
+        pytest.skip('numba not importable')
+    rng = np.random.default_rng(7)
+    height, width, radius = 60, 70, 3
+    gate = (rng.random((height, width)) < 0.8).astype(np.uint8)
+    suspects = (rng.random((height, width)) < 0.3).astype(np.uint8)
+    for count in (12, 900):         # the few-moves and the many-moves paths
+        cells = rng.choice(height * width, count, replace=False)
+        cells.sort()                # row order, as a pass lists them
+        moves = np.stack([cells // width, cells % width, np.zeros(count, np.int64)],
+                         axis=1).astype(np.int32)
+        whole = np.zeros((height, width), np.uint8)
+        kernels.envelope_region(moves, count, radius, gate, suspects, whole)
+        by_rows = np.zeros((height, width), np.uint8)
+        for start, stop in ((0, 7), (7, 8), (8, 31), (31, 60)):
+            kernels.envelope_region_rows(moves, count, radius, gate, suspects, by_rows,
+                                         start, stop)
+        np.testing.assert_array_equal(by_rows, whole)
+        assert whole.any()

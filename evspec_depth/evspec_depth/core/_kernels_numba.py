@@ -2599,6 +2599,33 @@ def envelope_region(moves, count, radius, gate, suspects, out):
 
 
 @_jit
+def envelope_region_rows(moves, count, radius, gate, suspects, out, row_from, row_to):
+    """:func:`envelope_region`'s marks of rows ``[row_from, row_to)`` only.
+
+    The same pixels: within ``radius`` (Chebyshev) of a move and a suspect (``suspects``
+    size 0: every pixel), or within 1 of a move, and a nonzero ``gate`` (size 0: none).
+    ``moves[:count]`` must be in row order (as a pass lists them); ``out`` rows there
+    zero on entry. Row ranges called in turn give the whole region of those moves.
+    """
+    height, width = out.shape
+    gated = gate.size > 0
+    track = suspects.size > 0
+    first = np.searchsorted(moves[:count, 0], row_from - radius)
+    for i in range(first, count):
+        v = moves[i, 0]
+        if v >= row_to + radius:
+            break
+        u = moves[i, 1]
+        for y in range(max(v - radius, row_from), min(v + radius + 1, row_to, height)):
+            near_row = abs(y - v) <= 1
+            for x in range(max(u - radius, 0), min(u + radius + 1, width)):
+                visit = np.uint8(1)
+                if track:
+                    visit = suspects[y, x] | np.uint8(near_row & (abs(x - u) <= 1))
+                out[y, x] |= np.uint8(gate[y, x] != 0 if gated else 1) & visit
+
+
+@_jit
 def envelope_stale(line, lines_read, depth_bits, depths_read_bits, time_bits,
                    times_read_bits, gate, gates_read, near_mask, read, rows, radius, moves,
                    count, suspects, spread, row_scratch, row_changed, prefix, out):

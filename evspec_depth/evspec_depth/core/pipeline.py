@@ -169,8 +169,9 @@ class DepthResult:
     fit, support filter and triangulation had finished while the scan arrived, which the
     close kept (its loop resumed after them); ``early_envelope_rows``: the same for the
     envelope's first pass, of whose pixels the close answered ``early_envelope_stale``
-    again (their inputs had changed since); ``early_filtered_rows``: for the
-    surface-support filter and the row mean.
+    again (their inputs had changed since); ``early_second_pass_rows`` /
+    ``early_second_pass_stale``: the same for its second pass; ``early_filtered_rows``:
+    for the surface-support filter and the row mean.
     """
 
     depth: np.ndarray
@@ -184,6 +185,8 @@ class DepthResult:
     early_refined_rows: int = 0
     early_envelope_rows: int = 0
     early_envelope_stale: int = 0
+    early_second_pass_rows: int = 0
+    early_second_pass_stale: int = 0
     early_filtered_rows: int = 0
 
     @property
@@ -376,6 +379,14 @@ class EarlyDecode:
         self.depths_read = None
         self.times_read = None
         self.gates_read = None
+        self.pass1_line = None
+        self.pass1_depth = None
+        self.pass1_gate = None
+        self.pass1_applied = 0
+        self.region = None
+        self.pass2_moves = None
+        self.pass2_count = 0
+        self.pass2_rows = 0
         self.out_line = None
         self.out_depth = None
         self.filtered_rows = 0
@@ -431,6 +442,7 @@ class DepthEstimator:
         self._scratch_owner = None      # the EarlyDecode whose rows the scratch holds
         self._open_off_pixels = 0       # off_mask flags an unfinished refine left set
         self._refine_early_skips = 0    # scans whose finish waits for the close (retry)
+        self._second_stale = 0          # pixels the close's second envelope pass redid
 
     ROW_QUIET_US = 2000.0
     """Quiet time after which a row with events is taken as complete [µs] (0 = only by
@@ -532,6 +544,12 @@ class DepthEstimator:
                 # the latency field's block rows upsampled along x, and one row of it
                 'field_rows': np.empty((2, self.block_model.shape[0], width)),
                 'row_fields': np.empty((2, width), np.float32),
+                # envelope_stale's output and scratch (the close's check of early passes)
+                'stale': np.empty((height, width), np.uint8),
+                'stale_spread': np.empty((height, width), np.uint8),
+                'stale_row': np.empty(width, np.uint8),
+                'stale_rows': np.empty(height, np.uint8),
+                'stale_prefix': np.empty(width + 1, np.int32),
             }
         return self._scratch
 
@@ -768,10 +786,18 @@ class DepthEstimator:
             if first is not None:
                 envelope_early, envelope_stale = first[0], first[4]
                 first = first[:4]
+            self._second_stale = 0
+
+            def second(region):
+                return self._early_second_pass(early, line_int, depth0, tmap, layer_pixels,
+                                               region)
             moved = se.envelope_redecode(line_int, depth0, tmap, g, prior.offset_us,
                                          radius=c.envelope_radius_px, backend=self.backend,
                                          monotone=self._monotone, gate=gate,
-                                         first_pass=first, near_mask=layer_pixels,
+                                         first_pass=first,
+                                         second_pass=second if fast and early is not None
+                                         else None,
+                                         near_mask=layer_pixels,
                                          surface_quantile=self._surface_quantile(),
                                          edge_screen=self._edge_screen(),
                                          iterations=c.envelope_passes)
@@ -836,6 +862,8 @@ class DepthEstimator:
                            early_refined_rows=refined_early,
                            early_envelope_rows=envelope_early,
                            early_envelope_stale=envelope_stale,
+                           early_second_pass_rows=0 if early is None else early.pass2_rows,
+                           early_second_pass_stale=self._second_stale,
                            early_filtered_rows=filtered_early)
 
     def _layer(self, tmap, depth0, prior):
@@ -1254,9 +1282,10 @@ class DepthEstimator:
             early.times_read = np.empty(shape, np.float32)
             early.out_line = np.empty(shape, np.float32)
             early.out_depth = np.empty(shape, np.float32)
-        early.lines_read[early.rows_read:rows] = early.line_int[early.rows_read:rows]
-        early.depths_read[early.rows_read:rows] = b['depth0'][early.rows_read:rows]
-        early.times_read[early.rows_read:rows] = tmap[early.rows_read:rows]
+        read_from = early.rows_read
+        early.lines_read[read_from:rows] = early.line_int[read_from:rows]
+        early.depths_read[read_from:rows] = b['depth0'][read_from:rows]
+        early.times_read[read_from:rows] = tmap[read_from:rows]
         early.rows_read = max(early.rows_read, rows)
         envelope_to = rows - c.envelope_radius_px
         if c.envelope and self._gate_valid and envelope_to > early.envelope_rows:
@@ -1275,6 +1304,8 @@ class DepthEstimator:
                 first_move=early.envelope_count, radius=c.envelope_radius_px,
                 surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())
             early.envelope_rows = envelope_to
+            if c.envelope_passes == 2:
+                self._second_pass_early(tmap, early, read_from, rows)
         readable = self._finish_readable(early, rows)
         lag = c.refine_half_window if c.refine else 0
         step_to = readable if lag else readable - 1
@@ -1286,6 +1317,82 @@ class DepthEstimator:
         early.refine_step = step_to
         early.finish_rows = max(early.finish_rows, readable)
         self._filter_early(early)
+
+    def _second_pass_early(self, tmap, early, read_from, rows):
+        """Run the envelope's second pass over the early rows its inputs are known for.
+
+        On copies of the rows read with the first pass's moves so far applied
+        (``pass1_line`` / ``pass1_depth`` / ``pass1_gate``, rows ``< rows``): over the rows
+        ``envelope_radius_px`` above the first pass's (``pass2_rows``), whose region
+        (``region``: :func:`envelope_region_rows`) and window only read first-pass moves
+        already found. The close answers again what changed since
+        (:meth:`_early_second_pass`).
+        """
+        c = self.config
+        g = self.geometry
+        b = self._buffers()
+        kernels = numba_kernels()
+        if early.pass1_line is None:
+            shape = early.line_int.shape
+            early.pass1_line = np.empty(shape, np.int32)
+            early.pass1_depth = np.empty(shape, np.float32)
+            early.pass1_gate = np.empty(shape, np.uint8)
+            early.region = np.zeros(shape, np.uint8)
+            early.pass2_moves = np.empty((early.line_int.size, 3), np.int32)
+        early.pass1_line[read_from:rows] = early.line_int[read_from:rows]
+        early.pass1_depth[read_from:rows] = b['depth0'][read_from:rows]
+        early.pass1_gate[read_from:rows] = b['gate'][read_from:rows]
+        applied = early.pass1_applied
+        kernels.envelope_apply(early.envelope_moves[applied:], early.envelope_count - applied,
+                               early.pass1_line, early.pass1_depth, early.pass1_gate,
+                               g.ray_a, g.ray_b, g.line_centre, g.line_focal, g.coef_alpha,
+                               g.coef_beta)
+        early.pass1_applied = early.envelope_count
+        radius = c.envelope_radius_px
+        to = early.envelope_rows - radius
+        if to <= early.pass2_rows:
+            return
+        kernels.envelope_region_rows(early.envelope_moves, early.envelope_count,
+                                     max(radius, 1), early.pass1_gate,
+                                     early.envelope_suspects, early.region,
+                                     early.pass2_rows, to)
+        early.pass2_count = se.envelope_pass_rows(
+            early.pass1_line, early.pass1_depth, tmap, g, early.prior.offset_us,
+            self._monotone, early.region, early.pass2_moves, se._NO_GATE, later_pass=True,
+            row_from=early.pass2_rows, row_to=to, first_move=early.pass2_count,
+            radius=radius, surface_quantile=self._surface_quantile(),
+            edge_screen=self._edge_screen())
+        early.pass2_rows = to
+
+    def _early_second_pass(self, early, line_int, depth0, tmap, layer_pixels, region):
+        """Return the early second envelope pass for the close's ``region``, or None.
+
+        ``(rows, moves, count)`` for :func:`.surface_envelope.envelope_redecode`'s
+        ``second_pass``: the early pass's moves of the pixels whose inputs are still what it
+        read (:func:`envelope_stale` on the first pass's results: lines, depths, times,
+        their region flag, the near rule), the others answered again now.
+        """
+        if early is None or early.pass2_rows <= 0:
+            return None
+        c = self.config
+        b = self._buffers()
+        rows = early.pass2_rows
+        kept, stale = numba_kernels().envelope_stale(
+            line_int, early.pass1_line, depth0.view(np.uint32),
+            early.pass1_depth.view(np.uint32), tmap.view(np.uint32),
+            early.times_read.view(np.uint32), region, early.region,
+            layer_pixels if layer_pixels is not None else se._NO_GATE, early.envelope_rows,
+            rows, c.envelope_radius_px, early.pass2_moves, early.pass2_count, se._NO_GATE,
+            b['stale_spread'], b['stale_row'], b['stale_rows'], b['stale_prefix'],
+            b['stale'])
+        self._second_stale = int(stale)
+        count = se.envelope_pass_rows(
+            line_int, depth0, tmap, self.geometry, early.prior.offset_us, self._monotone,
+            b['stale'], early.pass2_moves, se._NO_GATE, later_pass=True, row_from=0,
+            row_to=rows, first_move=kept, radius=c.envelope_radius_px,
+            near_mask=layer_pixels, surface_quantile=self._surface_quantile(),
+            edge_screen=self._edge_screen())
+        return (rows, early.pass2_moves, count)
 
     def _finish_readable(self, early, rows):
         """Return how many of the first ``rows`` early rows the finish may read now.
@@ -1332,13 +1439,6 @@ class DepthEstimator:
                     early.envelope_suspects, 0)
         c = self.config
         b = self._buffers()
-        if 'stale' not in b:
-            height, width = line_int.shape
-            b['stale'] = np.empty((height, width), np.uint8)
-            b['stale_spread'] = np.empty((height, width), np.uint8)
-            b['stale_row'] = np.empty(width, np.uint8)
-            b['stale_rows'] = np.empty(height, np.uint8)
-            b['stale_prefix'] = np.empty(width + 1, np.int32)
         gate = b['gate']
         moves = early.envelope_moves
         suspects = early.envelope_suspects if c.envelope_passes > 1 else se._NO_GATE

@@ -344,7 +344,7 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
                       backend=None, monotone=None, gate=None, first_pass=None,
                       near_threshold=NEAR_THRESHOLD_LINES, near_cos_min=NEAR_COS_MIN,
                       near_mask=None, surface_quantile=SURFACE_QUANTILE,
-                      edge_screen=EDGE_SCREEN_LINES):
+                      edge_screen=EDGE_SCREEN_LINES, second_pass=None):
     """Move pixels decoded too late onto the lower envelope of their surface (module doc).
 
     ``line`` (H, W) int32 integer lines (-1 = none), ``depth`` (H, W) float32 [m] of those
@@ -363,6 +363,10 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
     1 here for the next pass). ``first_pass`` (numba path): ``(rows, moves, count,
     suspects)`` of a first pass already run over rows ``< rows`` on these very inputs
     (an early decode's, while the scan arrived): the first pass runs on from there.
+    ``second_pass`` (numba path, two passes): called with the second pass's region (its
+    gate) once the first pass's moves are applied; ``(rows, moves, count)`` of that pass
+    already run over rows ``< rows`` on the inputs it now has (or None): it runs on from
+    there, appending to those moves.
     """
     from .lines import _line_depth_numpy
     g = geometry
@@ -385,11 +389,15 @@ def envelope_redecode(line, depth, tmap, geometry, law_offset_us, radius=RADIUS_
         suspects = np.zeros(line.shape, np.uint8) if int(iterations) > 1 else _NO_GATE
     for iteration in range(int(iterations)):
         if use_numba:
+            row_from, first_move = (first_rows, first_moves) if iteration == 0 else (0, 0)
+            if iteration == 1 and last == 1 and second_pass is not None:
+                started = second_pass(pass_gate)
+                if started is not None:
+                    row_from, moves, first_move = started
             changed = envelope_pass_rows(
                 line, depth, tmap, g, law_offset_us, monotone, pass_gate, moves,
                 suspects if iteration < last else _NO_GATE, later_pass=iteration > 0,
-                row_from=first_rows if iteration == 0 else 0,
-                first_move=first_moves if iteration == 0 else 0, radius=radius,
+                row_from=row_from, first_move=first_move, radius=radius,
                 quantile=quantile, threshold=threshold, rel_tol=rel_tol,
                 min_count=min_count, cos_min=cos_min, near_threshold=near_threshold,
                 near_cos_min=near_cos_min, near_mask=near_mask,
