@@ -36,6 +36,7 @@ from std_msgs.msg import Header
 from evspec_depth import conversions as conv
 from evspec_depth.core.pipeline import DepthConfig, DepthConfigError
 from evspec_depth.core.readout import READOUT_LIMIT_MEV_S, ReadoutMonitor
+from evspec_depth.core.scans import NODE_TAIL_US
 from evspec_depth.core.stream import DepthStream, PacketDecoder, PacketError
 from evspec_depth.core.time_map import TIME_STATISTICS
 from evspec_driver.conversions import PacketFormatError, packet_words
@@ -283,7 +284,7 @@ class DepthNode(Node):
                                  "packets' frame (else the calibration's)", read_only=True),
             use_triggers=declare_bool(self, 'use_triggers', True, 'cut scans at EXT_TRIGGER '
                                       'edges (false: blanking gaps)', read_only=True),
-            scan_tail_us=declare_float(self, 'scan_tail_us', 600.0, 50.0, 3600.0,
+            scan_tail_us=declare_float(self, 'scan_tail_us', NODE_TAIL_US, 50.0, 3600.0,
                                        'a scan closes this long after its active part '
                                        '(latency tail) [us]', read_only=True),
             gap_us=declare_float(self, 'gap_us', 1500.0, 200.0, 3600.0,

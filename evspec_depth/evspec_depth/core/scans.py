@@ -182,6 +182,11 @@ class _OpenScan:
         self.partial = None
 
 
+NODE_TAIL_US = 600.0
+"""depth_node's ``scan_tail_us``: a live scan closes this long after its active part
+[µs] (the assembler's own default, 1 ms, is the offline tools')."""
+
+
 class ScanAssembler:
     """Cut a decoded event stream into scans (see the module docstring)."""
 

@@ -12,11 +12,12 @@ Scans are VGA frames of the virtual rig (portable, full physics, EVT 3.0 encoded
   (``evspec_depth.conversions``);
 - ``at_close_median_ms`` / ``at_close_p95_ms``: what is left when a scan closes when the
   time map and the latency votes are built per 1 ms packet while it arrives (as
-  ``DepthStream`` / depth_node do: up to the time its ``ScanAssembler`` closes it,
-  ``close_after_us`` after the origin) and the rows whose latency field is settled are
-  decoded in bands as they complete (``decode_while_arriving``; off with
-  ``--no-decode-while-arriving``), the envelope's first pass and the sub-line fit,
-  support filter and triangulation running over those rows too
+  ``DepthStream`` / depth_node do, up to the time the node's ``ScanAssembler`` closes it:
+  ``close_after_us`` after the origin with the node's ``scan_tail_us``) and the rows
+  whose latency field is settled are decoded in bands as they complete
+  (``decode_while_arriving``; off with ``--no-decode-while-arriving``), the envelope's
+  two passes and the sub-line fit, support filter and triangulation running over those
+  rows too
   (``refine_while_arriving``, the close goes on after them;
   off with ``--no-refine-while-arriving``, here and in the live node);
   ``per_packet_ms_per_scan``: that work, summed over the scan's packets;
@@ -129,10 +130,10 @@ def bench_scans(estimator, scans, warmup, repeats):
     from std_msgs.msg import Header
 
     from evspec_depth import conversions as conv
-    from evspec_depth.core.scans import ScanAssembler
+    from evspec_depth.core.scans import NODE_TAIL_US, ScanAssembler
     g = estimator.geometry
-    close_after_us = ScanAssembler(g.frame_period_us, g.active_scan_us,
-                                   g.scan_start_us).close_after_us
+    close_after_us = ScanAssembler(g.frame_period_us, g.active_scan_us, g.scan_start_us,
+                                   tail_us=NODE_TAIL_US).close_after_us
     header = Header(stamp=Time(sec=1, nanosec=0), frame_id='evspec_camera_optical_frame')
     depth_ms, full_ms, close_ms, packet_ms, stages = [], [], [], [], {}
     decode_ms, messages_ms = [], []
@@ -154,8 +155,8 @@ def bench_scans(estimator, scans, warmup, repeats):
             conv.pointcloud_msg(result.depth, g.ray_x, g.ray_y, header)
             t_messages = time.perf_counter()
             # the node's way: time map + latency votes per 1 ms packet while the scan
-            # arrives, the rest when it closes — where the stream closes it: the events
-            # after origin + close_after_us belong to no scan (ScanAssembler)
+            # arrives, the rest when it closes — where depth_node's stream closes it: the
+            # events after origin + close_after_us belong to no scan (ScanAssembler)
             partial = estimator.open_time_map(origin)
             if partial is not None:
                 arrived = events[:np.searchsorted(events['t'], origin + close_after_us)]
