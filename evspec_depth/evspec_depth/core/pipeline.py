@@ -401,6 +401,17 @@ class EarlyDecode:
         """Return how many rows were decoded early."""
         return int(np.count_nonzero(self.band_of_row >= 0))
 
+    def keep_rows(self, name, source, start, stop):
+        """Copy rows ``[start, stop)`` of ``source`` into attribute ``name`` (made on first use).
+
+        The snapshots of what an early pass read, for the close to compare with.
+        """
+        kept = getattr(self, name)
+        if kept is None:
+            kept = np.empty(source.shape, source.dtype)
+            setattr(self, name, kept)
+        kept[start:stop] = source[start:stop]
+
 
 def _equal_bits(a, b):
     """Elementwise: the cells of two float64 grids with the same bits (bool)."""
@@ -1275,26 +1286,20 @@ class DepthEstimator:
         """
         c = self.config
         b = self._buffers()
-        if early.lines_read is None:
-            shape = early.line_int.shape
-            early.lines_read = np.empty(shape, np.int32)
-            early.depths_read = np.empty(shape, np.float32)
-            early.times_read = np.empty(shape, np.float32)
-            early.out_line = np.empty(shape, np.float32)
-            early.out_depth = np.empty(shape, np.float32)
+        if early.out_line is None:
+            early.out_line = np.empty(early.line_int.shape, np.float32)
+            early.out_depth = np.empty(early.line_int.shape, np.float32)
         read_from = early.rows_read
-        early.lines_read[read_from:rows] = early.line_int[read_from:rows]
-        early.depths_read[read_from:rows] = b['depth0'][read_from:rows]
-        early.times_read[read_from:rows] = tmap[read_from:rows]
+        for name, source in (('lines_read', early.line_int), ('depths_read', b['depth0']),
+                             ('times_read', tmap)):
+            early.keep_rows(name, source, read_from, rows)
         early.rows_read = max(early.rows_read, rows)
         envelope_to = rows - c.envelope_radius_px
         if c.envelope and self._gate_valid and envelope_to > early.envelope_rows:
             if early.envelope_moves is None:
                 early.envelope_moves = np.empty((early.line_int.size, 3), np.int32)
                 early.envelope_suspects = np.zeros(early.line_int.shape, np.uint8)
-                early.gates_read = np.empty(early.line_int.shape, np.uint8)
-            early.gates_read[early.envelope_rows:envelope_to] = \
-                b['gate'][early.envelope_rows:envelope_to]
+            early.keep_rows('gates_read', b['gate'], early.envelope_rows, envelope_to)
             early.envelope_count = se.envelope_pass_rows(
                 early.line_int, b['depth0'], tmap, self.geometry,
                 early.prior.offset_us, self._monotone, b['gate'],
@@ -1332,16 +1337,12 @@ class DepthEstimator:
         g = self.geometry
         b = self._buffers()
         kernels = numba_kernels()
-        if early.pass1_line is None:
-            shape = early.line_int.shape
-            early.pass1_line = np.empty(shape, np.int32)
-            early.pass1_depth = np.empty(shape, np.float32)
-            early.pass1_gate = np.empty(shape, np.uint8)
-            early.region = np.zeros(shape, np.uint8)
+        if early.region is None:
+            early.region = np.zeros(early.line_int.shape, np.uint8)
             early.pass2_moves = np.empty((early.line_int.size, 3), np.int32)
-        early.pass1_line[read_from:rows] = early.line_int[read_from:rows]
-        early.pass1_depth[read_from:rows] = b['depth0'][read_from:rows]
-        early.pass1_gate[read_from:rows] = b['gate'][read_from:rows]
+        for name, source in (('pass1_line', early.line_int), ('pass1_depth', b['depth0']),
+                             ('pass1_gate', b['gate'])):
+            early.keep_rows(name, source, read_from, rows)
         applied = early.pass1_applied
         kernels.envelope_apply(early.envelope_moves[applied:], early.envelope_count - applied,
                                early.pass1_line, early.pass1_depth, early.pass1_gate,
