@@ -337,9 +337,14 @@ class EarlyDecode:
     close adds those of the rows it keeps). The envelope's first pass
     (``envelope_lines_rows``) runs over the rows whose ± ``envelope_radius_px``
     neighbourhood is decoded (``envelope_rows``; its moves and suspect flags so far in
-    ``envelope_moves`` / ``envelope_count`` / ``envelope_suspects``): the close runs on from
-    there — from above the first row it read that changed, when one did — unless the
-    layer split moved pixels. The fused sub-line fit + support filter + triangulation
+    ``envelope_moves`` / ``envelope_count`` / ``envelope_suspects``; what it read in
+    ``lines_read`` / ``depths_read`` / ``times_read`` / ``gates_read``), and its second
+    pass over the rows ``envelope_radius_px`` above (``pass2_rows``, moves in
+    ``pass2_moves`` / ``pass2_count``, its region in ``region``) on copies of the rows
+    read with the first pass's moves applied (``pass1_line`` / ``pass1_depth`` /
+    ``pass1_gate``, rows ``< pass1_rows``): the close keeps each pass's answers but for
+    the pixels whose inputs changed since, which it answers again (``stale`` /
+    ``pass2_stale`` of them). The fused sub-line fit + support filter + triangulation
     (``refine_finish_rows``) also runs over the rows decoded so far that the envelope can
     no longer move: ``refine_step`` is the next step of its row loop, ``rows_read`` how
     many rows of ``line_int`` the envelope has read and ``finish_rows`` the finish (their
@@ -382,11 +387,14 @@ class EarlyDecode:
         self.pass1_line = None
         self.pass1_depth = None
         self.pass1_gate = None
+        self.pass1_rows = 0
         self.pass1_applied = 0
         self.region = None
         self.pass2_moves = None
         self.pass2_count = 0
         self.pass2_rows = 0
+        self.stale = 0
+        self.pass2_stale = 0
         self.out_line = None
         self.out_depth = None
         self.filtered_rows = 0
@@ -453,7 +461,6 @@ class DepthEstimator:
         self._scratch_owner = None      # the EarlyDecode whose rows the scratch holds
         self._open_off_pixels = 0       # off_mask flags an unfinished refine left set
         self._refine_early_skips = 0    # scans whose finish waits for the close (retry)
-        self._second_stale = 0          # pixels the close's second envelope pass redid
 
     ROW_QUIET_US = 2000.0
     """Quiet time after which a row with events is taken as complete [µs] (0 = only by
@@ -784,7 +791,7 @@ class DepthEstimator:
                     self._open_gate_in_layer_blocks(layer)
         ms['layer'] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        moved = envelope_early = envelope_stale = 0
+        moved = envelope_early = 0
         # the rows the early envelope pass and finish read: unchanged so far? (compared
         # once; unless the envelope moves pixels, the finish needs no second look)
         read_same = fast and early is not None and early.rows_read > 0 and np.array_equal(
@@ -794,10 +801,7 @@ class DepthEstimator:
             first = self._early_envelope(early, line_int, depth0, tmap, redo, layer_pixels,
                                          read_same) \
                 if fast and early is not None else None
-            if first is not None:
-                envelope_early, envelope_stale = first[0], first[4]
-                first = first[:4]
-            self._second_stale = 0
+            envelope_early = 0 if first is None else first[0]
 
             def second(region):
                 return self._early_second_pass(early, line_int, depth0, tmap, layer_pixels,
@@ -872,9 +876,9 @@ class DepthEstimator:
                            int(np.count_nonzero(redo == 0)),
                            early_refined_rows=refined_early,
                            early_envelope_rows=envelope_early,
-                           early_envelope_stale=envelope_stale,
+                           early_envelope_stale=0 if early is None else early.stale,
                            early_second_pass_rows=0 if early is None else early.pass2_rows,
-                           early_second_pass_stale=self._second_stale,
+                           early_second_pass_stale=0 if early is None else early.pass2_stale,
                            early_filtered_rows=filtered_early)
 
     def _layer(self, tmap, depth0, prior):
@@ -1310,7 +1314,7 @@ class DepthEstimator:
                 surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())
             early.envelope_rows = envelope_to
             if c.envelope_passes == 2:
-                self._second_pass_early(tmap, early, read_from, rows)
+                self._second_pass_early(tmap, early, rows)
         readable = self._finish_readable(early, rows)
         lag = c.refine_half_window if c.refine else 0
         step_to = readable if lag else readable - 1
@@ -1323,16 +1327,19 @@ class DepthEstimator:
         early.finish_rows = max(early.finish_rows, readable)
         self._filter_early(early)
 
-    def _second_pass_early(self, tmap, early, read_from, rows):
+    def _second_pass_early(self, tmap, early, rows):
         """Run the envelope's second pass over the early rows its inputs are known for.
 
-        On copies of the rows read with the first pass's moves so far applied
-        (``pass1_line`` / ``pass1_depth`` / ``pass1_gate``, rows ``< rows``): over the rows
+        On copies of the first ``rows`` rows read with the first pass's moves so far
+        applied (``pass1_line`` / ``pass1_depth`` / ``pass1_gate``, made from the first
+        move on: without one the second pass does not run at all): over the rows
         ``envelope_radius_px`` above the first pass's (``pass2_rows``), whose region
         (``region``: :func:`envelope_region_rows`) and window only read first-pass moves
         already found. The close answers again what changed since
         (:meth:`_early_second_pass`).
         """
+        if not early.envelope_count:
+            return
         c = self.config
         g = self.geometry
         b = self._buffers()
@@ -1342,7 +1349,8 @@ class DepthEstimator:
             early.pass2_moves = np.empty((early.line_int.size, 3), np.int32)
         for name, source in (('pass1_line', early.line_int), ('pass1_depth', b['depth0']),
                              ('pass1_gate', b['gate'])):
-            early.keep_rows(name, source, read_from, rows)
+            early.keep_rows(name, source, early.pass1_rows, rows)
+        early.pass1_rows = rows
         applied = early.pass1_applied
         kernels.envelope_apply(early.envelope_moves[applied:], early.envelope_count - applied,
                                early.pass1_line, early.pass1_depth, early.pass1_gate,
@@ -1386,7 +1394,7 @@ class DepthEstimator:
             rows, c.envelope_radius_px, early.pass2_moves, early.pass2_count, se._NO_GATE,
             b['stale_spread'], b['stale_row'], b['stale_rows'], b['stale_prefix'],
             b['stale'])
-        self._second_stale = int(stale)
+        early.pass2_stale = int(stale)
         count = se.envelope_pass_rows(
             line_int, depth0, tmap, self.geometry, early.prior.offset_us, self._monotone,
             b['stale'], early.pass2_moves, se._NO_GATE, later_pass=True, row_from=0,
@@ -1420,11 +1428,11 @@ class DepthEstimator:
         """Return the envelope's first pass over the early rows for the close, or None.
 
         ``(rows, moves, count, suspects)`` (``first_pass`` of
-        :func:`.surface_envelope.envelope_redecode`) and the pixels answered again; None
-        when no early pass ran. When nothing it read changed — no row decoded again
-        (``redo``), no layer split (``layer_pixels`` None: the pixels it decodes again
-        take the near rule, even those it leaves on their line), its lines as read
-        (``read_same``) — its moves and suspect flags as they are. Else the pixels
+        :func:`.surface_envelope.envelope_redecode`; the pixels answered again in
+        ``early.stale``); None when no early pass ran. When nothing it read changed — no
+        row decoded again (``redo``), no layer split (``layer_pixels`` None: the pixels it
+        decodes again take the near rule, even those it leaves on their line), its lines
+        as read (``read_same``) — its moves and suspect flags as they are. Else the pixels
         whose answer may have changed (:func:`envelope_stale`: another gate, a near-rule
         pixel — the early pass ran without the rule — or another line, depth or time
         within ``envelope_radius_px``) are answered again, with the close's inputs,
@@ -1437,7 +1445,7 @@ class DepthEstimator:
         read = early.rows_read
         if read_same and layer_pixels is None and not redo[:read].any():
             return (rows, early.envelope_moves, early.envelope_count,
-                    early.envelope_suspects, 0)
+                    early.envelope_suspects)
         c = self.config
         b = self._buffers()
         gate = b['gate']
@@ -1455,7 +1463,8 @@ class DepthEstimator:
             b['stale'], moves, suspects, row_from=0, row_to=rows, first_move=kept,
             radius=c.envelope_radius_px, near_mask=layer_pixels,
             surface_quantile=self._surface_quantile(), edge_screen=self._edge_screen())
-        return (rows, moves, count, early.envelope_suspects, int(stale))
+        early.stale = int(stale)
+        return (rows, moves, count, early.envelope_suspects)
 
     def finalize(self, line_int, fit, min_support):
         """Line choice (fit, else integer), support filter and triangulation.
